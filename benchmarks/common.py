@@ -1,0 +1,154 @@
+"""Helpers shared by the benchmarks: timing, the machine's copy bandwidth, tables and JSON rows.
+
+Timings are medians of many runs after warm-up (the first calls compile and fill caches). JAX
+calls are synchronised with ``jax.block_until_ready`` inside the timed region, so asynchronous
+dispatch cannot hide work.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Wall-clock statistics of one callable, in milliseconds."""
+
+    median_ms: float
+    min_ms: float
+    max_ms: float
+    runs: int
+
+
+def _block(result: Any) -> Any:
+    try:
+        import jax
+    except ImportError:  # pragma: no cover - jax is a dependency
+        return result
+    return jax.block_until_ready(result)
+
+
+def time_fn(
+    fn: Callable[[], Any],
+    *,
+    warmup: int = 3,
+    repeats: int = 20,
+    min_time_s: float = 0.0,
+    max_repeats: int = 1000,
+) -> Timing:
+    """Time ``fn()`` (no arguments; close over the inputs): ``warmup`` untimed calls, then at least
+    ``repeats`` timed calls, continuing until ``min_time_s`` of timed work (at most ``max_repeats``).
+
+    JAX results are blocked on inside the timed region; NumPy and PyTorch CPU calls are synchronous.
+    """
+    for _ in range(warmup):
+        _block(fn())
+    times = []
+    total = 0.0
+    while len(times) < repeats or (total < min_time_s and len(times) < max_repeats):
+        start = time.perf_counter()
+        _block(fn())
+        elapsed = time.perf_counter() - start
+        times.append(elapsed * 1e3)
+        total += elapsed
+    return Timing(statistics.median(times), min(times), max(times), len(times))
+
+
+def copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
+    """Measured memory copy bandwidth of this machine in GB/s (bytes read + bytes written).
+
+    Copies a buffer well beyond the caches with NumPy (one thread) and reports the best of
+    ``repeats``: an optimistic floor, which is what a bandwidth bound should be.
+    """
+    src = np.ones(nbytes // 8, dtype=np.float64)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        np.copyto(dst, src)
+        best = min(best, time.perf_counter() - start)
+    return 2 * src.nbytes / best / 1e9
+
+
+def bandwidth_floor_ms(nbytes: float, bandwidth_gbs: float) -> float:
+    """Time to move ``nbytes`` (read + written) at ``bandwidth_gbs``: no kernel can beat it."""
+    return nbytes / (bandwidth_gbs * 1e9) * 1e3
+
+
+@dataclass
+class Row:
+    """One benchmark result; ``ratio`` = hrjax_ms / reference_ms (NaN without a reference)."""
+
+    name: str
+    shape: str
+    hrjax_ms: float
+    reference_ms: float = math.nan
+    floor_ms: float = math.nan
+    reference: str = ""
+
+    @property
+    def ratio(self) -> float:
+        if not (self.reference_ms > 0):
+            return math.nan
+        return self.hrjax_ms / self.reference_ms
+
+    def as_json(self) -> dict:
+        """Row as a JSON object with at least name, shape, hrjax_ms, reference_ms, ratio."""
+        out = asdict(self)
+        out["ratio"] = self.ratio
+        # JSON has no NaN: missing numbers become null.
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+
+
+def _fmt(x: float, digits: int = 2) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def format_table(rows: Sequence[Row]) -> str:
+    """Plain-text table of the rows."""
+    header = ("name", "shape", "hrjax ms", "ref ms", "ratio", "floor ms", "reference")
+    body = [
+        (
+            r.name,
+            r.shape,
+            _fmt(r.hrjax_ms),
+            _fmt(r.reference_ms),
+            _fmt(r.ratio, 3),
+            _fmt(r.floor_ms, 3),
+            r.reference or "-",
+        )
+        for r in rows
+    ]
+    widths = [max(len(str(c)) for c in col) for col in zip(header, *body)]
+    lines = ["  ".join(str(c).ljust(w) for c, w in zip(line, widths)) for line in (header, *body)]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def write_json(path: str | os.PathLike, rows: Iterable[Row]) -> None:
+    """Write the rows as a JSON list of objects (keys: name, shape, hrjax_ms, reference_ms, ratio, ...)."""
+    with open(path, "w") as f:
+        json.dump([r.as_json() for r in rows], f, indent=2)
+        f.write("\n")
+
+
+def machine_summary() -> str:
+    """One line describing where the numbers were measured."""
+    import platform
+
+    import jax
+
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
+        f"jax {jax.__version__} on {jax.default_backend()}"
+    )

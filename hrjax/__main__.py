@@ -1,0 +1,5 @@
+import sys
+
+from hrjax.cli import main
+
+sys.exit(main())

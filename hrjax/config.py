@@ -1,0 +1,331 @@
+"""Typed, validated experiment configurations.
+
+An experiment is a Python file with ``get_config() -> Config`` (big_vision style). The shipped
+ones live in ``hrjax/configs/`` (``configs/`` at the repository root points there) and can be
+named without a path: ``load_config("paper_table3b_augmentation")``. Values are overridden with
+``key=value`` strings (``--set loss.geometry_weight=0.2``), parsed by the field's type.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import typing
+from collections.abc import Iterable
+from pathlib import Path
+
+from hrjax.errors import HrjaxError
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    width: float = 1.0  # channel multiplier; 1.0 is ResNet18 / Monodepth2
+    num_pose_nets: int = 2  # M
+    w_t_init: float = 0.0  # learnable weights of the supervised pose loss
+    w_q_init: float = -3.0
+    sync_batchnorm: bool = True  # BatchNorm statistics over the whole global batch
+    pretrained_encoder: str = ""  # .npz from tools/convert_resnet18.py; "" = random init
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    photometric_weight: float = 1.0  # alpha_1
+    geometry_weight: float = 0.1  # alpha_2
+    smoothness_weight: float = 0.5  # alpha_3
+    augment_weight: float = 2.0  # alpha_4 (official code: 1.0)
+    l1_weight: float = 0.15  # lambda_rho; SSIM gets 1 - lambda_rho
+    num_scales: int = 4
+    stop_depth_coarse: bool = True  # stop_D on every depth at levels m < M
+    compose_order: str = "consistent"  # "consistent": T_m @ T^r_m; "paper": T^r_m @ T_m
+    smoothness_normalization: str = "max"  # "max" (official code) or "min" (paper text)
+    auto_mask: bool = True
+    weight_mask: bool = True  # M^weight = 1 - D^diff
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+    enabled: bool = True
+    start_step: int = 0  # the official code switches augmentation on halfway
+    probability: float = 1.0  # per batch
+    # Rotation about the camera axes (pitch = x, yaw = y, roll = z), degrees.
+    rotation_sigma_deg: tuple[float, float, float] = (0.45, 2.25, 0.45)
+    rotation_clip_deg: tuple[float, float, float] = (0.9, 4.5, 0.9)
+    translation: bool = True  # the paper is 6-DoF; the official code defaults to rotation only
+    translation_sigma: tuple[float, float, float] = (0.05, 0.025, 0.25)
+    translation_clip: tuple[float, float, float] = (0.1, 0.075, 0.5)
+    dilation: int = 3  # kernel size of dilate(H')
+    inpaint_radius: int = 3
+    filler: str = "telea"  # "telea" (OpenCV, host) or "diffuse" (pure JAX)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    dataset: str = "synthetic"  # synthetic | kitti_raw | kitti_odom | folder
+    root: str = ""  # dataset root; for "synthetic" where it is rendered ("" = <workdir>/synthetic)
+    split_file: str = ""  # kitti_raw: lines "folder frame side"
+    sequences: tuple[str, ...] = ()  # kitti_odom / synthetic: sequence names ("" = all)
+    intrinsics_file: str = ""  # folder: calib.txt, 3x3 matrix or normalised intrinsics
+    height: int = 256
+    width: int = 832
+    flip: bool = True
+    num_threads: int = 2
+    synthetic_sequences: int = 2
+    synthetic_frames: int = 100
+    synthetic_seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    learning_rate: float = 1e-4
+    b1: float = 0.9
+    b2: float = 0.999
+    decay_steps: int = 0  # step decay every this many steps; 0 = constant rate
+    decay_factor: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 4  # global batch, split over devices
+    num_steps: int = 200_000
+    log_every: int = 10
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    name: str = "default"
+    description: str = ""
+    model: ModelConfig = ModelConfig()
+    loss: LossConfig = LossConfig()
+    augment: AugmentConfig = AugmentConfig()
+    data: DataConfig = DataConfig()
+    optim: OptimConfig = OptimConfig()
+    train: TrainConfig = TrainConfig()
+
+    def replace(self, **sections) -> "Config":
+        """A copy with whole sections or top-level fields replaced, then validated."""
+        return validate(dataclasses.replace(self, **sections))
+
+
+_CHOICES = {
+    "loss.compose_order": ("consistent", "paper"),
+    "loss.smoothness_normalization": ("max", "min"),
+    "augment.filler": ("telea", "diffuse"),
+    "data.dataset": ("synthetic", "kitti_raw", "kitti_odom", "folder"),
+}
+
+
+def validate(config: Config) -> Config:
+    """Checks value ranges and choices; raises HrjaxError naming the key."""
+
+    def fail(key: str, message: str):
+        raise HrjaxError(f"config {config.name!r}: {key} {message}")
+
+    for key, choices in _CHOICES.items():
+        value = get_value(config, key)
+        if value not in choices:
+            fail(key, f"is {value!r}, expected one of {', '.join(choices)}")
+    for key in ("data.height", "data.width"):
+        value = get_value(config, key)
+        if value <= 0 or value % 32:
+            fail(key, f"is {value}; image sizes must be positive multiples of 32 (ResNet strides)")
+    if not 1 <= config.model.num_pose_nets <= 4:
+        fail("model.num_pose_nets", f"is {config.model.num_pose_nets}; 1..4 PoseNets are supported")
+    if config.model.width <= 0:
+        fail("model.width", "must be positive")
+    if not 1 <= config.loss.num_scales <= 4:
+        fail("loss.num_scales", "must be 1..4")
+    if not 0.0 <= config.loss.l1_weight <= 1.0:
+        fail("loss.l1_weight", "must lie in [0, 1]")
+    if not 0.0 <= config.augment.probability <= 1.0:
+        fail("augment.probability", "must lie in [0, 1]")
+    if config.augment.dilation < 1 or config.augment.dilation % 2 == 0:
+        fail("augment.dilation", "must be a positive odd kernel size")
+    for key in ("rotation_sigma_deg", "rotation_clip_deg", "translation_sigma", "translation_clip"):
+        value = getattr(config.augment, key)
+        if len(value) != 3 or any(v < 0 for v in value):
+            fail(f"augment.{key}", "must be three non-negative numbers")
+    if config.train.batch_size < 1:
+        fail("train.batch_size", "must be at least 1")
+    if config.train.num_steps < 0:
+        fail("train.num_steps", "must be non-negative")
+    for key in ("log_every", "checkpoint_every", "keep_checkpoints"):
+        if getattr(config.train, key) < 1:
+            fail(f"train.{key}", "must be at least 1")
+    if config.optim.learning_rate <= 0:
+        fail("optim.learning_rate", "must be positive")
+    return config
+
+
+def get_value(config: Config, key: str):
+    obj = config
+    for part in key.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _field_types(cls) -> dict[str, typing.Any]:
+    return typing.get_type_hints(cls)
+
+
+def _parse(text: str, annotation, key: str):
+    """Parses a command-line string into the type of a config field."""
+    origin = typing.get_origin(annotation)
+    try:
+        if annotation is bool:
+            lowered = text.strip().lower()
+            if lowered in ("1", "true", "yes", "on"):
+                return True
+            if lowered in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(text)
+        if annotation is int:
+            return int(text)
+        if annotation is float:
+            return float(text)
+        if annotation is str:
+            return text
+        if origin is tuple:
+            args = typing.get_args(annotation)
+            stripped = text.strip().strip("()[]")
+            items = [item.strip() for item in stripped.split(",") if item.strip()]
+            if len(args) == 2 and args[1] is Ellipsis:
+                return tuple(_parse(item, args[0], key) for item in items)
+            if len(items) != len(args):
+                raise ValueError(f"expected {len(args)} comma-separated values")
+            return tuple(_parse(item, arg, key) for item, arg in zip(items, args))
+    except ValueError as err:
+        raise HrjaxError(f"--set {key}={text}: cannot read as {_type_name(annotation)} ({err})") from None
+    raise HrjaxError(f"--set {key}: unsupported field type {annotation}")
+
+
+def _type_name(annotation) -> str:
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
+    """Applies ``section.field=value`` strings; an unknown key is an error."""
+    for item in overrides:
+        if "=" not in item:
+            raise HrjaxError(f"--set {item!r}: expected key=value, e.g. loss.geometry_weight=0.2")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        parts = key.split(".")
+        sections = _field_types(Config)
+        if len(parts) == 1 and parts[0] in ("name", "description"):
+            config = dataclasses.replace(config, **{parts[0]: text})
+            continue
+        if len(parts) != 2 or parts[0] not in sections or not dataclasses.is_dataclass(sections[parts[0]]):
+            raise HrjaxError(f"--set {key}: unknown config key (sections: {', '.join(_section_names())})")
+        section_name, field_name = parts
+        section = getattr(config, section_name)
+        fields = _field_types(type(section))
+        if field_name not in fields:
+            raise HrjaxError(
+                f"--set {key}: unknown config key; {section_name} has {', '.join(sorted(fields))}"
+            )
+        value = _parse(text, fields[field_name], key)
+        config = dataclasses.replace(
+            config, **{section_name: dataclasses.replace(section, **{field_name: value})}
+        )
+    return validate(config)
+
+
+def _section_names() -> list[str]:
+    return [name for name, t in _field_types(Config).items() if dataclasses.is_dataclass(t)]
+
+
+def available_configs() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.name.startswith("_"))
+
+
+def _resolve(name_or_path: str) -> Path:
+    path = Path(name_or_path)
+    if path.suffix == ".py" or len(path.parts) > 1:
+        if not path.exists():
+            raise HrjaxError(f"config file {path} does not exist")
+        return path
+    shipped = CONFIG_DIR / f"{name_or_path}.py"
+    if not shipped.exists():
+        raise HrjaxError(
+            f"unknown config {name_or_path!r}; shipped configs: {', '.join(available_configs())}"
+        )
+    return shipped
+
+
+def load_config(name_or_path: str, overrides: Iterable[str] = ()) -> Config:
+    """Loads ``get_config()`` from a config file (or a shipped config by name) and applies overrides."""
+    path = _resolve(name_or_path)
+    spec = importlib.util.spec_from_file_location(f"hrjax_config_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as err:  # a user's config file: report where it broke
+        raise HrjaxError(f"config file {path}: {type(err).__name__}: {err}") from err
+    if not hasattr(module, "get_config"):
+        raise HrjaxError(f"config file {path} defines no get_config()")
+    config = module.get_config()
+    if not isinstance(config, Config):
+        raise HrjaxError(f"config file {path}: get_config() returned {type(config).__name__}, not Config")
+    return apply_overrides(validate(config), overrides)
+
+
+def to_dict(config: Config) -> dict:
+    return dataclasses.asdict(config)
+
+
+def from_dict(data: dict) -> Config:
+    """Inverse of ``to_dict`` (e.g. the config.json of a work directory); unknown keys are errors."""
+    sections = {}
+    hints = _field_types(Config)
+    for key, value in data.items():
+        if key not in hints:
+            raise HrjaxError(f"config: unknown key {key!r}")
+        cls = hints[key]
+        if dataclasses.is_dataclass(cls):
+            fields = _field_types(cls)
+            unknown = set(value) - set(fields)
+            if unknown:
+                raise HrjaxError(f"config: unknown keys in {key}: {', '.join(sorted(unknown))}")
+            sections[key] = cls(
+                **{k: tuple(v) if typing.get_origin(fields[k]) is tuple else v for k, v in value.items()}
+            )
+        else:
+            sections[key] = value
+    return validate(Config(**sections))
+
+
+def dumps(config: Config) -> str:
+    return json.dumps(to_dict(config), indent=2, sort_keys=True)
+
+
+def section_replace(config: Config, **changes) -> Config:
+    """``section_replace(cfg, loss=dict(geometry_weight=0.2))``: field-level edits of sections."""
+    updated = {
+        name: dataclasses.replace(getattr(config, name), **fields) for name, fields in changes.items()
+    }
+    return validate(dataclasses.replace(config, **updated))
+
+
+__all__ = [
+    "AugmentConfig",
+    "Config",
+    "DataConfig",
+    "LossConfig",
+    "ModelConfig",
+    "OptimConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "available_configs",
+    "dumps",
+    "from_dict",
+    "load_config",
+    "section_replace",
+    "to_dict",
+    "validate",
+]

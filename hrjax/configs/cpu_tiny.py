@@ -1,0 +1,15 @@
+"""A minutes-long CPU run: quarter-width networks at 64x192 on the synthetic world (demo, tests)."""
+
+from hrjax.config import AugmentConfig, Config, DataConfig, ModelConfig, TrainConfig
+
+
+def get_config():
+    return Config(
+        name="cpu_tiny",
+        description=__doc__,
+        model=ModelConfig(width=0.25, num_pose_nets=2),
+        augment=AugmentConfig(enabled=True),
+        data=DataConfig(dataset="synthetic", height=64, width=192, synthetic_sequences=4,
+                        synthetic_frames=60),
+        train=TrainConfig(batch_size=4, num_steps=2000, log_every=10, checkpoint_every=200),
+    )

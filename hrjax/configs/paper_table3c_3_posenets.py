@@ -1,0 +1,13 @@
+"""Table III(c) 3-pose: 3 PoseNets with stop_D and pose augmentation."""
+
+from hrjax.configs._base import paper_config
+
+
+def get_config():
+    return paper_config(
+        "paper_table3c_3_posenets",
+        "Table III(c) 3-pose: 3 PoseNets with stop_D and pose augmentation.",
+        num_pose_nets=3,
+        stop_depth_coarse=True,
+        augment=True,
+    )

@@ -1,0 +1,76 @@
+"""Pinhole camera: back-projection, projection and intrinsics for resized images.
+
+Pixel (u, v) = (column, row) and the centre of pixel (u, v) sits at coordinate (u, v) (OpenCV
+and KITTI convention). The arithmetic is written out per coordinate rather than as per-pixel
+3x3 matrix products, which XLA's CPU backend runs several times slower.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+# Points closer than this (in depth units) count as behind the camera.
+MIN_DEPTH = 1e-3
+
+
+def pixel_grid(height: int, width: int, dtype=jnp.float32) -> tuple[jax.Array, jax.Array]:
+    """Pixel-centre coordinates ``(u, v)``, each (H, W)."""
+    u = jnp.broadcast_to(jnp.arange(width, dtype=dtype)[None, :], (height, width))
+    v = jnp.broadcast_to(jnp.arange(height, dtype=dtype)[:, None], (height, width))
+    return u, v
+
+
+def backproject(depth: ArrayLike, K: ArrayLike) -> jax.Array:
+    """(H, W) depth and (3, 3) intrinsics -> (H, W, 3) camera points ``depth * K^-1 [u, v, 1]``."""
+    depth = jnp.asarray(depth)
+    K = jnp.asarray(K, dtype=depth.dtype)
+    u, v = pixel_grid(*depth.shape, dtype=depth.dtype)
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y_n = (v - cy) / fy
+    x_n = (u - cx - s * y_n) / fx
+    return jnp.stack([x_n * depth, y_n * depth, depth], axis=-1)
+
+
+def project(points: ArrayLike, K: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """(..., 3) camera points -> pixel coordinates (..., 2) as (u, v), and depth z (...).
+
+    Points with z below ``MIN_DEPTH`` are projected as if at ``MIN_DEPTH`` (finite output); callers
+    decide validity from the returned z.
+    """
+    points = jnp.asarray(points)
+    K = jnp.asarray(K, dtype=points.dtype)
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    inv_z = 1.0 / jnp.maximum(z, MIN_DEPTH)
+    u = K[0, 0] * x * inv_z + K[0, 1] * y * inv_z + K[0, 2]
+    v = K[1, 1] * y * inv_z + K[1, 2]
+    return jnp.stack([u, v], axis=-1), z
+
+
+def transform_points(T_b_from_a: ArrayLike, points_a: ArrayLike) -> jax.Array:
+    """(4, 4) transform applied to (..., 3) points, written out per coordinate."""
+    T = jnp.asarray(T_b_from_a)
+    p = jnp.asarray(points_a)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    return jnp.stack(
+        [T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3] for i in range(3)], axis=-1
+    )
+
+
+def scale_intrinsics(K: ArrayLike, scale_x: float, scale_y: float):
+    """Intrinsics of an image resized by (scale_x, scale_y) = (new_w / old_w, new_h / old_h).
+
+    With pixel centres at integer coordinates, a resize maps u to (u + 0.5) * s - 0.5, so
+    c' = (c + 0.5) * s - 0.5 and f' = f * s. (Monodepth2 scales c by s, which is off by
+    (s - 1) / 2 pixels.) Works on NumPy and JAX arrays alike and keeps the input's type.
+    """
+    xp = jnp if isinstance(K, jax.Array) else np
+    K = xp.asarray(K)
+    S = xp.asarray([[scale_x, 0.0, 0.0], [0.0, scale_y, 0.0], [0.0, 0.0, 1.0]], dtype=K.dtype)
+    offset = xp.asarray(
+        [[0.0, 0.0, 0.5 * (scale_x - 1.0)], [0.0, 0.0, 0.5 * (scale_y - 1.0)], [0.0, 0.0, 0.0]],
+        dtype=K.dtype,
+    )
+    return S @ K + offset * K[2:3, 2:3]
