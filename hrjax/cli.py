@@ -52,24 +52,25 @@ def _load(name: str):
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser, subparsers = build_parser()
-    # Parse in two passes: the first finds the subcommand, the second knows its arguments.
-    known, _ = parser.parse_known_args(argv)
-    debug = known.debug or "--debug" in argv
-    if known.command is None:
+    # The subcommand's own arguments are added only once we know which one runs (lazy imports).
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command not in COMMANDS:
+        parser.parse_args(argv)  # prints help, or the usage error for an unknown command
         parser.print_help()
         return 0
+    debug = "--debug" in argv
     try:
-        module = _load(known.command)
-        module.add_arguments(subparsers[known.command])
+        module = _load(command)
+        module.add_arguments(subparsers[command])
         args = parser.parse_args(argv)
         return int(module.run(args) or 0)
     except HrjaxError as err:
         if debug:
             traceback.print_exc()
-        print(f"hrjax {known.command}: error: {err}", file=sys.stderr)
+        print(f"hrjax {command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"hrjax {known.command}: interrupted", file=sys.stderr)
+        print(f"hrjax {command}: interrupted", file=sys.stderr)
         return 130
 
 
