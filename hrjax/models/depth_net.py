@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import jax
+import jax.numpy as jnp
 from flax import nnx
 from jax.typing import ArrayLike
 
@@ -14,7 +15,7 @@ from hrjax.models.resnet import ResNet18Encoder
 # Monodepth2's decoder widths, one per decoder level (level i works at 1/2^i of the input).
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 NUM_SCALES = 4
-# disparity = MAX_DISP_SCALE * sigmoid + MIN_DISP (official code and SC-SfM), so depth < 100.
+# disparity = DISP_SCALE * sigmoid + MIN_DISP (official code and SC-SfM), so depth < 100.
 DISP_SCALE = 10.0
 MIN_DISP = 0.01
 
@@ -41,7 +42,7 @@ class DepthDecoder(nnx.Module):
         for i in range(4, -1, -1):
             x = upsample_nearest_x2(self.upconv_0[i](x))
             if i > 0:
-                x = jax.numpy.concatenate([x, features[i - 1]], axis=-1)
+                x = jnp.concatenate([x, features[i - 1]], axis=-1)
             x = self.upconv_1[i](x)
             if i < NUM_SCALES:
                 sigmoids[i] = jax.nn.sigmoid(self.dispconv[i](x)[..., 0])

@@ -108,10 +108,10 @@ class ConvBlock(nnx.Module):
 
 def max_pool_3x3_s2(x: ArrayLike) -> jax.Array:
     """3x3 max-pool, stride 2, padding 1 with -inf (torch.nn.MaxPool2d(3, 2, 1))."""
-    x = jnp.asarray(x)
+    # A Python -inf init lets lax recognise the max monoid (reduce_window_max, differentiable).
     return jax.lax.reduce_window(
-        x,
-        jnp.array(-jnp.inf, x.dtype),
+        jnp.asarray(x),
+        -jnp.inf,
         jax.lax.max,
         window_dimensions=(1, 3, 3, 1),
         window_strides=(1, 2, 2, 1),
