@@ -25,13 +25,7 @@ def pixel_grid(height: int, width: int, dtype=jnp.float32) -> tuple[jax.Array, j
 
 def backproject(depth: ArrayLike, K: ArrayLike) -> jax.Array:
     """(H, W) depth and (3, 3) intrinsics -> (H, W, 3) camera points ``depth * K^-1 [u, v, 1]``."""
-    depth = jnp.asarray(depth)
-    K = jnp.asarray(K, dtype=depth.dtype)
-    u, v = pixel_grid(*depth.shape, dtype=depth.dtype)
-    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    y_n = (v - cy) / fy
-    x_n = (u - cx - s * y_n) / fx
-    return jnp.stack([x_n * depth, y_n * depth, depth], axis=-1)
+    return jnp.stack(backproject_xyz(depth, K), axis=-1)
 
 
 def project(points: ArrayLike, K: ArrayLike) -> tuple[jax.Array, jax.Array]:
@@ -41,22 +35,51 @@ def project(points: ArrayLike, K: ArrayLike) -> tuple[jax.Array, jax.Array]:
     decide validity from the returned z.
     """
     points = jnp.asarray(points)
-    K = jnp.asarray(K, dtype=points.dtype)
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    inv_z = 1.0 / jnp.maximum(z, MIN_DEPTH)
-    u = K[0, 0] * x * inv_z + K[0, 1] * y * inv_z + K[0, 2]
-    v = K[1, 1] * y * inv_z + K[1, 2]
+    u, v, z = project_xyz(points[..., 0], points[..., 1], points[..., 2], K)
     return jnp.stack([u, v], axis=-1), z
 
 
 def transform_points(T_b_from_a: ArrayLike, points_a: ArrayLike) -> jax.Array:
     """(4, 4) transform applied to (..., 3) points, written out per coordinate."""
-    T = jnp.asarray(T_b_from_a)
     p = jnp.asarray(points_a)
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    return jnp.stack(
-        [T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3] for i in range(3)], axis=-1
-    )
+    return jnp.stack(transform_xyz(T_b_from_a, p[..., 0], p[..., 1], p[..., 2]), axis=-1)
+
+
+# The kernels below keep x, y, z (and u, v) as separate arrays: XLA's CPU backend is several
+# times slower on arrays with a minor axis of size 3 than on the same arithmetic written out.
+
+
+def backproject_xyz(depth: ArrayLike, K: ArrayLike) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(H, W) depth -> camera coordinates ``(x, y, z)``, each (H, W)."""
+    depth = jnp.asarray(depth)
+    K = jnp.asarray(K, dtype=depth.dtype)
+    u, v = pixel_grid(*depth.shape, dtype=depth.dtype)
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y_n = (v - cy) / fy
+    x_n = (u - cx - s * y_n) / fx
+    return x_n * depth, y_n * depth, depth
+
+
+def transform_xyz(
+    T_b_from_a: ArrayLike, x: ArrayLike, y: ArrayLike, z: ArrayLike
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(4, 4) transform applied to points given as three coordinate arrays of one shape."""
+    T = jnp.asarray(T_b_from_a)
+    return tuple(T[i, 0] * x + T[i, 1] * y + T[i, 2] * z + T[i, 3] for i in range(3))
+
+
+def project_xyz(
+    x: ArrayLike, y: ArrayLike, z: ArrayLike, K: ArrayLike
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Camera coordinates -> ``(u, v, z)``; z below ``MIN_DEPTH`` projects as if at ``MIN_DEPTH``."""
+    z = jnp.asarray(z)
+    K = jnp.asarray(K, dtype=z.dtype)
+    inv_z = 1.0 / jnp.maximum(z, MIN_DEPTH)
+    x_n = x * inv_z
+    y_n = y * inv_z
+    u = K[0, 0] * x_n + K[0, 1] * y_n + K[0, 2]
+    v = K[1, 1] * y_n + K[1, 2]
+    return u, v, z
 
 
 def scale_intrinsics(K: ArrayLike, scale_x: float, scale_y: float):
@@ -64,7 +87,8 @@ def scale_intrinsics(K: ArrayLike, scale_x: float, scale_y: float):
 
     With pixel centres at integer coordinates, a resize maps u to (u + 0.5) * s - 0.5, so
     c' = (c + 0.5) * s - 0.5 and f' = f * s. (Monodepth2 scales c by s, which is off by
-    (s - 1) / 2 pixels.) Works on NumPy and JAX arrays alike and keeps the input's type.
+    (s - 1) / 2 pixels.) K may be (..., 3, 3); works on NumPy and JAX arrays alike and keeps the
+    input's type.
     """
     xp = jnp if isinstance(K, jax.Array) else np
     K = xp.asarray(K)
@@ -73,4 +97,4 @@ def scale_intrinsics(K: ArrayLike, scale_x: float, scale_y: float):
         [[0.0, 0.0, 0.5 * (scale_x - 1.0)], [0.0, 0.0, 0.5 * (scale_y - 1.0)], [0.0, 0.0, 0.0]],
         dtype=K.dtype,
     )
-    return S @ K + offset * K[2:3, 2:3]
+    return S @ K + offset * K[..., 2:3, 2:3]

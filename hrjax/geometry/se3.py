@@ -32,18 +32,21 @@ def skew(v: ArrayLike) -> jax.Array:
 def axis_angle_to_matrix(axis_angle: ArrayLike) -> jax.Array:
     """(..., 3) rotation vector -> (..., 3, 3) rotation matrix (exact Rodrigues).
 
-    Finite value and gradient at zero: the coefficients sin(t)/t and (1 - cos t)/t^2 switch to
-    their Taylor series for small angles, and the large-angle branch never sees t = 0.
+    ``R = I + a W + b W^2`` with ``W = skew(w)``, ``a = sin(t)/t`` and ``b = (1 - cos t)/t^2``,
+    t = |w|. b is evaluated as ``(sin(t/2) / (t/2))^2 / 2``, which has no cancellation in
+    float32. Finite value and gradient at zero: below a tiny angle both coefficients switch to
+    their Taylor series, and the exact branch never sees t = 0 (its input is replaced, not
+    masked, so no NaN reaches the gradient).
     """
     w = jnp.asarray(axis_angle)
     theta_sq = jnp.sum(w * w, axis=-1)
     small = theta_sq < _SMALL_ANGLE_SQ
     safe_sq = jnp.where(small, 1.0, theta_sq)
     safe_theta = jnp.sqrt(safe_sq)
+    half = 0.5 * safe_theta
+    sinc_half = jnp.sin(half) / half
     a = jnp.where(small, 1.0 - theta_sq / 6.0 + theta_sq**2 / 120.0, jnp.sin(safe_theta) / safe_theta)
-    b = jnp.where(
-        small, 0.5 - theta_sq / 24.0 + theta_sq**2 / 720.0, (1.0 - jnp.cos(safe_theta)) / safe_sq
-    )
+    b = jnp.where(small, 0.5 - theta_sq / 24.0 + theta_sq**2 / 720.0, 0.5 * sinc_half * sinc_half)
     W = skew(w)
     eye = jnp.eye(3, dtype=W.dtype)
     return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)

@@ -1,12 +1,76 @@
-"""Forward warping: splat every pixel into a new camera with a z-buffer."""
+"""Forward warping: splat every pixel into a new camera with a z-buffer.
+
+The z-buffer is two scatter-mins over one flat buffer: the first finds the smallest depth per
+target pixel, the second the smallest source index among the points that reached it. Both are
+exact (a min does not depend on the order of the updates), so the result is deterministic on
+every backend and ties in depth go to the smallest source index (row-major). A single
+scatter-min over a packed (depth, index) key would need 31 + 18 bits, i.e. int64 (x64 mode);
+in int32 the depth would have to be quantised to ~13 bits, and ties of the quantised depth
+would then be broken by the index instead of the depth. A lexicographic ``lax.sort`` is exact
+too but several times slower on CPU (see benchmarks/bench_warp.py).
+
+Under ``jax.vmap`` the scatter runs once over the flattened batch (``custom_vmap``) instead of
+as a batched scatter, which XLA's CPU backend executes much more slowly.
+"""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import custom_batching
 from jax.typing import ArrayLike
 
-from hrjax.geometry.camera import MIN_DEPTH, backproject, project, transform_points
+from hrjax.geometry.camera import MIN_DEPTH, backproject_xyz, project_xyz, transform_xyz
+
+
+def _splat_targets(depth, T_new_from_old, K):
+    """Per example: flat target pixel of every source pixel (n = H*W where dropped) and its z."""
+    H, W = depth.shape
+    n = H * W
+    x, y, z = transform_xyz(T_new_from_old, *backproject_xyz(depth, K))
+    u, v, z = project_xyz(x, y, z, K)
+    u = jnp.round(u)
+    v = jnp.round(v)
+    keep = (z > MIN_DEPTH) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    # Clip before the integer conversion so huge coordinates (z near 0) stay well defined.
+    col = jnp.clip(u, 0, W - 1).astype(jnp.int32)
+    row = jnp.clip(v, 0, H - 1).astype(jnp.int32)
+    return jnp.where(keep, row * W + col, n).reshape(n), z.reshape(n)
+
+
+def _zbuffer_batched(depth: jax.Array, T_new_from_old: jax.Array, K: jax.Array):
+    """(B, H, W) depth, (B, 4, 4), (B, 3, 3) -> per-pixel winning source index (B, H*W), n at
+    holes, and the winning depth (B, H*W), inf at holes. One flat scatter over the batch."""
+    B, H, W = depth.shape
+    n = H * W
+    target, z = jax.vmap(_splat_targets)(depth, T_new_from_old, K)
+    offset = (jnp.arange(B, dtype=jnp.int32) * n)[:, None]
+    flat_target = jnp.where(target < n, target + offset, B * n).reshape(B * n)
+    z = z.reshape(B * n)
+    zbuf = jnp.full((B * n,), jnp.inf, z.dtype).at[flat_target].min(z, mode="drop")
+    winner = (flat_target < B * n) & (z == zbuf[jnp.minimum(flat_target, B * n - 1)])
+    source_index = jnp.tile(jnp.arange(n, dtype=jnp.int32), B)
+    source = (
+        jnp.full((B * n,), n, jnp.int32)
+        .at[jnp.where(winner, flat_target, B * n)]
+        .min(source_index, mode="drop")
+    )
+    return source.reshape(B, n), zbuf.reshape(B, n)
+
+
+@custom_batching.custom_vmap
+def _zbuffer(depth, T_new_from_old, K):
+    source, zbuf = _zbuffer_batched(depth[None], T_new_from_old[None], K[None])
+    return source[0], zbuf[0]
+
+
+@_zbuffer.def_vmap
+def _zbuffer_vmap(axis_size, in_batched, depth, T_new_from_old, K):
+    args = [
+        x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+        for x, batched in zip((depth, T_new_from_old, K), in_batched)
+    ]
+    return _zbuffer_batched(*args), (True, True)
 
 
 def forward_warp(
@@ -14,9 +78,11 @@ def forward_warp(
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Render (H, W, C) ``image`` with (H, W) ``depth`` from a camera moved by ``T_new_from_old``.
 
-    Every source pixel goes to the nearest target pixel. On collisions the smallest depth wins,
-    and among equal depths the smallest source index (row-major), so the result is
-    deterministic. Points behind the camera or landing outside the image are dropped.
+    Every source pixel goes to the nearest target pixel (coordinates rounded half to even).
+    On collisions the smallest depth in the new camera wins, and among equal depths the
+    smallest source index (row-major), so the result is deterministic. Points with
+    z <= MIN_DEPTH or landing outside the image are dropped, never clamped onto the border.
+    Gradients flow to ``image`` only (the z-buffer is piecewise constant in depth and pose).
 
     Returns:
       image: (H, W, C) splatted colours, 0 at holes.
@@ -24,21 +90,12 @@ def forward_warp(
       hit_mask: (H, W) 1.0 where some pixel landed, else 0.0.
     """
     image = jnp.asarray(image)
-    depth = jnp.asarray(depth, image.dtype)
     H, W, C = image.shape
     n = H * W
-    points = transform_points(T_new_from_old, backproject(depth, K))
-    coords, z = project(points, K)
-    u = jnp.round(coords[..., 0])
-    v = jnp.round(coords[..., 1])
-    keep = (z > MIN_DEPTH) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-    target = jnp.where(keep, v.astype(jnp.int32) * W + u.astype(jnp.int32), n).reshape(n)
-    z_flat = z.reshape(n)
-    zbuf = jnp.full((n,), jnp.inf, image.dtype).at[target].min(z_flat, mode="drop")
-    winner = (target < n) & (z_flat == zbuf[jnp.minimum(target, n - 1)])
-    source = jnp.full((n,), n, jnp.int32).at[jnp.where(winner, target, n)].min(
-        jnp.arange(n, dtype=jnp.int32), mode="drop"
-    )
+    depth = jax.lax.stop_gradient(jnp.asarray(depth, image.dtype))
+    T = jax.lax.stop_gradient(jnp.asarray(T_new_from_old, image.dtype))
+    K = jax.lax.stop_gradient(jnp.asarray(K, image.dtype))
+    source, zbuf = _zbuffer(depth, T, K)
     hit = source < n
     colours = image.reshape(n, C)[jnp.minimum(source, n - 1)]
     out_image = jnp.where(hit[:, None], colours, 0.0).reshape(H, W, C)

@@ -1,4 +1,12 @@
-"""Backward (inverse) warping: synthesise the target view by sampling the reference image."""
+"""Backward (inverse) warping: synthesise the target view by sampling the reference image.
+
+Bilinear sampling has a custom VJP. Autodiff of the gather-based sampler would transpose every
+gather into a scatter-add over all channels of every sampled image (the reference image, which
+training never differentiates, included) and route the coordinate gradient through the four
+weights. The custom rule computes the coordinate cotangent directly from the four gathered
+neighbours and gives each sampled image its own scatter-add, which XLA drops under ``jit`` when
+that image's gradient is not used. Values and gradients are those of plain autodiff (tested).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +14,113 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from hrjax.geometry.camera import MIN_DEPTH, backproject, project, transform_points
+from hrjax.geometry.camera import MIN_DEPTH, backproject_xyz, project_xyz, transform_xyz
+
+# Slack (pixels) of the validity test at the image border: float32 round-off of the
+# back-projection / projection round trip moves border pixels of an identity warp by ~1e-6 px.
+BORDER_TOLERANCE = 1e-3
+
+
+def _windows(u: jax.Array, v: jax.Array, height: int, width: int):
+    """Start (row, col) of each 2x2 neighbour window in the image padded by one zero pixel per side.
+
+    A coordinate has non-zero neighbours only in its support -1 <= u < W, -1 <= v < H; there the
+    window lies inside the padded image, whose zero border is the zero padding of the sampler.
+    Outside the support the window is clipped into range and its weights are zeroed.
+    """
+    u0 = jnp.floor(u)
+    v0 = jnp.floor(v)
+    in_support = (u >= -1) & (u < width) & (v >= -1) & (v < height)
+    rows = jnp.clip(v0 + 1.0, 0, height).astype(jnp.int32)
+    cols = jnp.clip(u0 + 1.0, 0, width).astype(jnp.int32)
+    starts = jnp.stack([rows.reshape(-1), cols.reshape(-1)], axis=-1)
+    return u - u0, v - v0, starts, in_support
+
+
+_WINDOW_GATHER = jax.lax.GatherDimensionNumbers(
+    offset_dims=(1, 2, 3), collapsed_slice_dims=(), start_index_map=(0, 1)
+)
+_WINDOW_SCATTER = jax.lax.ScatterDimensionNumbers(
+    update_window_dims=(1, 2, 3), inserted_window_dims=(), scatter_dims_to_operand_dims=(0, 1)
+)
+
+
+def _gather_windows(image: jax.Array, starts: jax.Array) -> jax.Array:
+    """(H, W, C) image, (N, 2) window starts -> (N, 2, 2, C) neighbour windows."""
+    C = image.shape[-1]
+    padded = jnp.pad(image, ((1, 1), (1, 1), (0, 0)))
+    return jax.lax.gather(
+        padded, starts, _WINDOW_GATHER, slice_sizes=(2, 2, C),
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+
+
+def _lerp2(du: jax.Array, dv: jax.Array, in_support: jax.Array, windows: jax.Array) -> jax.Array:
+    """Bilinear interpolation in the (N, 2, 2, C) windows -> (..., C)."""
+    shape = du.shape + windows.shape[-1:]
+    c00, c01, c10, c11 = (windows[:, i, j].reshape(shape) for i in (0, 1) for j in (0, 1))
+    a = du[..., None]
+    top = c00 + a * (c01 - c00)
+    bottom = c10 + a * (c11 - c10)
+    out = top + dv[..., None] * (bottom - top)
+    return jnp.where(in_support[..., None], out, 0.0)
+
+
+def _sample_many_impl(images, u, v):
+    H, W, _ = images[0].shape
+    du, dv, starts, in_support = _windows(u, v, H, W)
+    windows = [_gather_windows(image, starts) for image in images]
+    outputs = tuple(_lerp2(du, dv, in_support, w) for w in windows)
+    return outputs, (du, dv, starts, in_support, windows)
+
+
+@jax.custom_vjp
+def _sample_many(images: tuple, u: jax.Array, v: jax.Array) -> tuple:
+    """Bilinearly sample each (H, W, C_i) image of ``images`` at pixel coordinates ``u``, ``v``."""
+    return _sample_many_impl(images, u, v)[0]
+
+
+def _sample_many_fwd(images, u, v):
+    # The images are the residuals: re-gathering the windows in the backward pass is cheaper
+    # than writing four neighbours per pixel to memory and reading them back.
+    return _sample_many(images, u, v), (images, u, v)
+
+
+def _channel_sum(x: jax.Array) -> jax.Array:
+    # Written out: XLA's CPU backend reduces small minor axes slowly.
+    total = x[..., 0]
+    for c in range(1, x.shape[-1]):
+        total = total + x[..., c]
+    return total
+
+
+def _sample_many_bwd(residuals, cotangents):
+    images, u, v = residuals
+    _, (du, dv, starts, in_support, windows) = _sample_many_impl(images, u, v)
+    a = du[..., None]
+    b = dv[..., None]
+    g_u = jnp.zeros_like(du)
+    g_v = jnp.zeros_like(dv)
+    g_images = []
+    for window, ct, image in zip(windows, cotangents, images):
+        H, W, C = image.shape
+        ct = jnp.where(in_support[..., None], ct, 0.0)
+        c00, c01, c10, c11 = (window[:, i, j].reshape(ct.shape) for i in (0, 1) for j in (0, 1))
+        g_u = g_u + _channel_sum(ct * ((1.0 - b) * (c01 - c00) + b * (c11 - c10)))
+        g_v = g_v + _channel_sum(ct * ((1.0 - a) * (c10 - c00) + a * (c11 - c01)))
+        # The transpose of the window gather: one scatter-add of 2x2 windows of weighted cotangents.
+        top = jnp.stack([(1.0 - a) * (1.0 - b) * ct, a * (1.0 - b) * ct], axis=-2)
+        bottom = jnp.stack([(1.0 - a) * b * ct, a * b * ct], axis=-2)
+        updates = jnp.stack([top, bottom], axis=-3).reshape(-1, 2, 2, C)
+        g_padded = jax.lax.scatter_add(
+            jnp.zeros((H + 2, W + 2, C), ct.dtype), starts, updates, _WINDOW_SCATTER,
+            mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+        )
+        g_images.append(g_padded[1:-1, 1:-1])
+    return tuple(g_images), g_u, g_v
+
+
+_sample_many.defvjp(_sample_many_fwd, _sample_many_bwd)
 
 
 def bilinear_sample(image: ArrayLike, coords: ArrayLike) -> jax.Array:
@@ -14,26 +128,12 @@ def bilinear_sample(image: ArrayLike, coords: ArrayLike) -> jax.Array:
 
     Each of the four neighbours outside the image contributes zero (``grid_sample`` with
     ``padding_mode='zeros'``), so the result fades to zero across the border pixel.
+    Differentiable in the image and the coordinates (piecewise linear: the coordinate
+    derivative at an integer coordinate is the one-sided one from the right).
     """
     image = jnp.asarray(image)
     coords = jnp.asarray(coords, dtype=image.dtype)
-    H, W, C = image.shape
-    u, v = coords[..., 0], coords[..., 1]
-    u0 = jnp.floor(u)
-    v0 = jnp.floor(v)
-    du = u - u0
-    dv = v - v0
-    flat = image.reshape(H * W, C)
-    out = jnp.zeros(u.shape + (C,), image.dtype)
-    for corner_v, weight_v in ((v0, 1.0 - dv), (v0 + 1.0, dv)):
-        for corner_u, weight_u in ((u0, 1.0 - du), (u0 + 1.0, du)):
-            inside = (corner_u >= 0) & (corner_u <= W - 1) & (corner_v >= 0) & (corner_v <= H - 1)
-            index = jnp.clip(corner_v, 0, H - 1).astype(jnp.int32) * W + jnp.clip(
-                corner_u, 0, W - 1
-            ).astype(jnp.int32)
-            weight = jnp.where(inside, weight_u * weight_v, 0.0)
-            out = out + weight[..., None] * flat[index]
-    return out
+    return _sample_many((image,), coords[..., 0], coords[..., 1])[0]
 
 
 def inverse_warp(
@@ -53,23 +153,30 @@ def inverse_warp(
       ref_depth: optional (H, W) depth of the reference view, sampled like the image.
 
     Returns:
-      image: (H, W, C) the reference image sampled at the projected target pixels.
+      image: (H, W, C) the reference image sampled at the projected target pixels (pixel
+        coordinates, no half-pixel offset; zero-padded outside the image).
       valid: (H, W) 1.0 where the projection lies inside the reference image (u in [0, W-1],
-        v in [0, H-1]) and in front of the camera, else 0.0.
+        v in [0, H-1], up to ``BORDER_TOLERANCE`` px of round-off) and in front of the camera
+        (z > MIN_DEPTH), else 0.0.
       projected_depth: (H, W) z of the target points in the reference camera (D^pro).
       sampled_ref_depth: (H, W) reference depth sampled at the projections (D^warp), or None.
     """
     ref_image = jnp.asarray(ref_image)
-    tgt_depth = jnp.asarray(tgt_depth)
+    tgt_depth = jnp.asarray(tgt_depth, ref_image.dtype)
     H, W = tgt_depth.shape
-    points_ref = transform_points(T_ref_from_tgt, backproject(tgt_depth, K))
-    coords, projected_depth = project(points_ref, K)
-    u, v = coords[..., 0], coords[..., 1]
-    valid = (projected_depth > MIN_DEPTH) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    T = jnp.asarray(T_ref_from_tgt, ref_image.dtype)
+    K = jnp.asarray(K, ref_image.dtype)
+    x, y, z = transform_xyz(T, *backproject_xyz(tgt_depth, K))
+    u, v, projected_depth = project_xyz(x, y, z, K)
+    tol = BORDER_TOLERANCE
+    valid = (
+        (projected_depth > MIN_DEPTH)
+        & (u >= -tol) & (u <= W - 1 + tol) & (v >= -tol) & (v <= H - 1 + tol)
+    )
     valid = valid.astype(ref_image.dtype)
     if ref_depth is None:
-        image = bilinear_sample(ref_image, coords)
+        (image,) = _sample_many((ref_image,), u, v)
         return image, valid, projected_depth, None
-    stacked = jnp.concatenate([ref_image, jnp.asarray(ref_depth, ref_image.dtype)[..., None]], axis=-1)
-    sampled = bilinear_sample(stacked, coords)
-    return sampled[..., :-1], valid, projected_depth, sampled[..., -1]
+    ref_depth = jnp.asarray(ref_depth, ref_image.dtype)
+    image, sampled = _sample_many((ref_image, ref_depth[..., None]), u, v)
+    return image, valid, projected_depth, sampled[..., 0]
