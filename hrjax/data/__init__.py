@@ -7,8 +7,9 @@ t+1 and reference = frame t of one sequence; ``hrjax.data.pipeline.BatchIterator
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import fields, replace
+
+from hrjax.config import DataConfig
 
 from hrjax.data.folder import FolderPairs, folder_frames
 from hrjax.data.kitti_odom import KittiOdometryPairs, odometry_frames, read_depth, read_poses
@@ -19,39 +20,20 @@ from hrjax.errors import HrjaxError
 DATASETS = ("kitti_raw", "kitti_odom", "folder", "synthetic")
 
 
-@dataclass(frozen=True)
-class DataConfig:
-    """Where the training pairs come from.
+def make_pair_source(config: DataConfig | None = None, /, **kwargs) -> PairSource:
+    """A pair source from a ``hrjax.config.DataConfig`` or the same fields as keyword arguments.
 
     dataset: one of ``DATASETS``; "synthetic" is a folder written by ``hrjax make-synthetic``
-      (KITTI odometry layout, colour camera).
-    root: dataset root (kitti_raw: the folder of dates; kitti_odom / synthetic: the folder holding
-      sequences/ and poses/; folder: the image folder).
-    split_file: kitti_raw only, lines of "folder frame side".
-    sequences: kitti_odom / synthetic, e.g. (0, 1, 2) or "00,01"; None = all.
-    height, width: network input size.
+    (KITTI odometry layout, colour camera). root: the dataset root (kitti_raw: the folder of
+    dates; kitti_odom / synthetic: the folder holding sequences/ and poses/; folder: the image
+    folder). split_file: kitti_raw only. sequences: kitti_odom / synthetic, empty = all.
     intrinsics_file: folder only.
     """
-
-    dataset: str = "synthetic"
-    root: str = ""
-    split_file: str | None = None
-    sequences: Sequence[int | str] | str | None = None
-    height: int = 128
-    width: int = 416
-    intrinsics_file: str | None = None
-
-
-def make_pair_source(config: DataConfig | None = None, /, **kwargs) -> PairSource:
-    """A pair source from a ``DataConfig`` or the same fields as keyword arguments."""
     names = {f.name for f in fields(DataConfig)}
     unknown = sorted(set(kwargs) - names)
     if unknown:
         raise HrjaxError(f"make_pair_source: unknown argument(s) {', '.join(unknown)} (known: {', '.join(sorted(names))})")
-    if config is None:
-        config = DataConfig(**kwargs)
-    elif kwargs:
-        config = DataConfig(**{**{n: getattr(config, n) for n in names}, **kwargs})
+    config = replace(config if config is not None else DataConfig(), **kwargs)
     if not config.root:
         raise HrjaxError(f"data.root is empty (dataset {config.dataset!r})")
     if config.dataset in ("kitti_odom", "synthetic"):
@@ -61,7 +43,7 @@ def make_pair_source(config: DataConfig | None = None, /, **kwargs) -> PairSourc
             raise HrjaxError(
                 f"no synthetic dataset at {config.root} (write one with: hrjax make-synthetic --out {config.root})"
             )
-        return KittiOdometryPairs(config.root, config.sequences, config.height, config.width,
+        return KittiOdometryPairs(config.root, config.sequences or None, config.height, config.width,
                                   camera=2 if config.dataset == "synthetic" else None)
     if config.dataset == "kitti_raw":
         if not config.split_file:

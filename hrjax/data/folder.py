@@ -16,7 +16,7 @@ from hrjax.errors import HrjaxError
 
 
 def _folder_group(folder, intrinsics_file) -> tuple[list[Path], CameraGroup]:
-    if intrinsics_file is None:
+    if not intrinsics_file:
         raise HrjaxError(f"a folder of images needs an intrinsics file (none given for {folder})")
     frames = list_images(folder)
     size = image_size(frames[0])
