@@ -1,4 +1,4 @@
-"""Hierarchical pose refinement: a coarse pose, then residual poses on virtual views (DESIGN 2.1)."""
+"""Hierarchical pose refinement: a coarse pose, then residuals on virtual views (DESIGN 2.1)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from collections.abc import Callable, Sequence
 import jax
 from jax.typing import ArrayLike
 
+from hrjax.errors import HrjaxError
 from hrjax.geometry import compose, inverse_warp, pose_vec_to_mat
 
 PoseNetFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -16,18 +17,27 @@ COMPOSE_ORDERS = ("consistent", "paper")
 _warp_batch = jax.vmap(lambda image, depth, T, K: inverse_warp(image, depth, T, K)[0])
 
 
+def check_order(order: str) -> None:
+    """Raises HrjaxError unless ``order`` is one of COMPOSE_ORDERS."""
+    if order not in COMPOSE_ORDERS:
+        raise HrjaxError(
+            f"compose order {order!r} is not one of {', '.join(COMPOSE_ORDERS)} "
+            "(loss.compose_order)"
+        )
+
+
 def compose_residual(T_m: ArrayLike, T_residual: ArrayLike, order: str = "consistent") -> jax.Array:
     """T_(m+1) from the current pose and the residual seen on the virtual view.
 
-    The virtual view X^w_m = inverse_warp(ref, D_tgt, T_m) is what a camera V with
-    T_ref_from_V = T_m would see, so a perfect estimator returns T_V_from_tgt = inv(T_m) T_true
-    and the consistent update is T_m @ T^r ("consistent"). The paper writes T^r @ T_m ("paper").
+    The virtual view X^w_m = inverse_warp(ref, D_tgt, T_m) is (up to reusing the target's depth)
+    what a camera V with T_ref_from_V = T_m would see, so a perfect estimator on (target, X^w_m)
+    returns T_V_from_tgt = inv(T_m) T_true and the consistent update is T_m @ T^r
+    ("consistent"). The paper writes T^r @ T_m ("paper"). (4, 4) or batched (..., 4, 4).
     """
+    check_order(order)
     if order == "consistent":
         return compose(T_m, T_residual)
-    if order == "paper":
-        return compose(T_residual, T_m)
-    raise ValueError(f"compose order {order!r} is not one of {COMPOSE_ORDERS}")
+    return compose(T_residual, T_m)
 
 
 def refine_poses(
@@ -47,10 +57,15 @@ def refine_poses(
       tgt_depth: (B, H, W) depth of the target, used (under stop_gradient) to build the virtual
         views; poses keep their gradients through the whole chain.
       K: (B, 3, 3) intrinsics.
+      order: "consistent" (T_(m+1) = T_m @ T^r_m, the default) or "paper" (T^r_m @ T_m).
 
     Returns:
       M poses T_1..T_M, each (B, 4, 4) T_ref_from_tgt; T_M is the most refined.
     """
+    check_order(order)
+    pose_nets = list(pose_nets)
+    if not pose_nets:
+        raise HrjaxError("refine_poses: needs at least one pose network")
     depth = jax.lax.stop_gradient(tgt_depth)
     T = pose_vec_to_mat(pose_nets[0](target, reference))
     poses = [T]

@@ -1,0 +1,323 @@
+"""The loss of one batch: both directions, all levels and scales, stop_D (DESIGN 2.2), L_aug (2.3).
+
+Term names (flat, for metrics.jsonl): ``photo/{fwd,bwd}/m{m}/s{n}`` and ``gc/{fwd,bwd}/m{m}/s{n}``
+are L^R_(m,n) and L^GC_(m,n) (batch means; m = 1..M is the PoseNet level, n = 0..3 the depth
+scale, 0 the finest; ``fwd`` has target X^{t+1}, ``bwd`` the swapped pair), ``smooth/tgt``,
+``smooth/ref``, and the sums ``photometric`` (L^R), ``geometry`` (L^GC), ``smooth``
+(L^smooth), ``total``; ``total_loss`` adds ``augment``, ``augment/active`` and ``aug/...``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from jax.typing import ArrayLike
+
+from hrjax import augment
+from hrjax.config import Config, LossConfig
+from hrjax.errors import HrjaxError
+from hrjax.losses import pair_losses, photometric_error, smoothness_loss
+from hrjax.refinement import refine_poses
+
+DIRECTIONS = ("fwd", "bwd")
+
+
+def upsample(maps: ArrayLike, height: int, width: int) -> jax.Array:
+    """(B, h, w) -> (B, height, width), bilinear, half-pixel centres (torch align_corners=False)."""
+    maps = jnp.asarray(maps)
+    if maps.shape[-2:] == (height, width):
+        return maps
+    return jax.image.resize(maps, maps.shape[:-2] + (height, width), method="linear")
+
+
+def predict_depths(
+    depth_net, target: ArrayLike, reference: ArrayLike, num_scales: int = 4
+) -> tuple[list[jax.Array], list[jax.Array]]:
+    """Full-resolution depths of both frames at the ``num_scales`` finest scales.
+
+    The DepthNet runs once on the (2B, H, W, 3) concatenation [target; reference], so in training
+    mode its BatchNorm statistics are those of both frames together (one running-statistics
+    update per step). Every disparity is upsampled to (H, W) before depth = 1 / disparity.
+
+    Returns:
+      (tgt_depths, ref_depths): two lists of ``num_scales`` (B, H, W) depths, finest first.
+    """
+    target = jnp.asarray(target)
+    reference = jnp.asarray(reference)
+    B, H, W = target.shape[:3]
+    disparities = depth_net(jnp.concatenate([target, reference], axis=0))
+    if len(disparities) < num_scales:
+        raise HrjaxError(
+            f"loss.num_scales is {num_scales} but the DepthNet returns {len(disparities)} scales"
+        )
+    depths = [1.0 / upsample(disp, H, W) for disp in disparities[:num_scales]]
+    return [d[:B] for d in depths], [d[B:] for d in depths]
+
+
+def predict_poses(
+    pose_nets,
+    target: ArrayLike,
+    reference: ArrayLike,
+    tgt_depth: ArrayLike,
+    ref_depth: ArrayLike,
+    K: ArrayLike,
+    *,
+    order: str = "consistent",
+) -> tuple[list[jax.Array], list[jax.Array]]:
+    """The refined pose chains of both directions.
+
+    One ``refine_poses`` call on the 2B pairs [(target, reference); (reference, target)] (the
+    backward direction is the swapped pair with the reference's depth for its virtual views), so
+    each PoseNet's BatchNorm statistics cover both directions.
+
+    Returns:
+      (poses_fwd, poses_bwd): M (B, 4, 4) poses each; forward ones are T_ref_from_tgt,
+      backward ones T_tgt_from_ref.
+    """
+    target = jnp.asarray(target)
+    reference = jnp.asarray(reference)
+    B = target.shape[0]
+    poses = refine_poses(
+        pose_nets,
+        jnp.concatenate([target, reference], axis=0),
+        jnp.concatenate([reference, target], axis=0),
+        jnp.concatenate([jnp.asarray(tgt_depth), jnp.asarray(ref_depth)], axis=0),
+        jnp.concatenate([jnp.asarray(K), jnp.asarray(K)], axis=0),
+        order=order,
+    )
+    return [T[:B] for T in poses], [T[B:] for T in poses]
+
+
+def losses_from_predictions(
+    tgt_depths: Sequence[ArrayLike],
+    ref_depths: Sequence[ArrayLike],
+    poses_fwd: Sequence[ArrayLike],
+    poses_bwd: Sequence[ArrayLike],
+    batch: Mapping[str, ArrayLike],
+    loss_config: LossConfig,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """alpha_1 L^R + alpha_2 L^GC + alpha_3 L^smooth from given depths and poses.
+
+    Args:
+      tgt_depths, ref_depths: N (B, H, W) full-resolution depths of target and reference, one per
+        scale, finest first (all N are used; ``predict_depths`` takes ``loss_config.num_scales``).
+      poses_fwd: M (B, 4, 4) T_ref_from_tgt, T_1 (coarsest) .. T_M.
+      poses_bwd: M (B, 4, 4) T_tgt_from_ref of the swapped pair.
+      batch: ``target`` (B, H, W, 3) = X^{t+1}, ``reference`` (B, H, W, 3) = X^t, ``K`` (B, 3, 3).
+      loss_config: weights, masks, stop_D and the smoothness normalisation.
+
+    L^R and L^GC are sums over both directions, levels m and scales n of batch means of the
+    per-example losses (``pair_losses``); with ``stop_depth_coarse`` every depth entering a
+    level m < M is ``stop_gradient``ed. L^smooth is the sum over both frames of the batch mean
+    of ``smoothness_loss`` on the finest depth.
+
+    Returns:
+      (scalar loss, terms) with the term names of this module's docstring.
+    """
+    target = jnp.asarray(batch["target"])
+    reference = jnp.asarray(batch["reference"])
+    K = jnp.asarray(batch["K"], target.dtype)
+    B = target.shape[0]
+    if len(tgt_depths) != len(ref_depths) or not tgt_depths:
+        raise HrjaxError(
+            f"losses: {len(tgt_depths)} target and {len(ref_depths)} reference depth scales given"
+        )
+    if len(poses_fwd) != len(poses_bwd) or not poses_fwd:
+        raise HrjaxError(
+            f"losses: {len(poses_fwd)} forward and {len(poses_bwd)} backward poses given"
+        )
+    num_levels = len(poses_fwd)
+
+    # Both directions at once: rows [:B] are forward (target X^{t+1}), rows [B:] backward.
+    images_tgt = jnp.concatenate([target, reference], axis=0)
+    images_ref = jnp.concatenate([reference, target], axis=0)
+    K2 = jnp.concatenate([K, K], axis=0)
+    identity_error = photometric_error(images_ref, images_tgt, loss_config.l1_weight)
+    depths_tgt = [jnp.concatenate([t, r], axis=0) for t, r in zip(tgt_depths, ref_depths)]
+    depths_ref = [jnp.concatenate([r, t], axis=0) for t, r in zip(tgt_depths, ref_depths)]
+
+    # Every (level, scale) pair in one vmapped call (a graph 8x smaller than a Python loop, which
+    # dominates compile time); stop_D is applied per level before stacking.
+    combos = [(m, n) for m in range(num_levels) for n in range(len(tgt_depths))]
+    stacked_tgt, stacked_ref, stacked_poses = [], [], []
+    for m, n in combos:
+        d_tgt, d_ref = depths_tgt[n], depths_ref[n]
+        if m < num_levels - 1 and loss_config.stop_depth_coarse:
+            d_tgt = jax.lax.stop_gradient(d_tgt)
+            d_ref = jax.lax.stop_gradient(d_ref)
+        stacked_tgt.append(d_tgt)
+        stacked_ref.append(d_ref)
+        stacked_poses.append(
+            jnp.concatenate([jnp.asarray(poses_fwd[m]), jnp.asarray(poses_bwd[m])], 0)
+        )
+
+    def one(tgt, ref, tgt_depth, ref_depth, T, K, identity):
+        out = pair_losses(
+            tgt,
+            ref,
+            tgt_depth,
+            ref_depth,
+            T,
+            K,
+            l1_weight=loss_config.l1_weight,
+            auto_mask=loss_config.auto_mask,
+            weight_mask=loss_config.weight_mask,
+            identity_error=identity,
+        )
+        return out.photometric, out.geometry
+
+    per_example = jax.vmap(one)  # over the 2B examples
+    per_combo = jax.vmap(per_example, in_axes=(None, None, 0, 0, 0, None, None))
+    photo, gc = per_combo(
+        images_tgt,
+        images_ref,
+        jnp.stack(stacked_tgt),
+        jnp.stack(stacked_ref),
+        jnp.stack(stacked_poses),
+        K2,
+        identity_error,
+    )  # each (len(combos), 2B)
+    photo = jnp.mean(photo.reshape(len(combos), 2, B), axis=-1)
+    gc = jnp.mean(gc.reshape(len(combos), 2, B), axis=-1)
+
+    terms: dict[str, jax.Array] = {}
+    for i, (m, n) in enumerate(combos):
+        for d, direction in enumerate(DIRECTIONS):
+            terms[f"photo/{direction}/m{m + 1}/s{n}"] = photo[i, d]
+            terms[f"gc/{direction}/m{m + 1}/s{n}"] = gc[i, d]
+    photometric = jnp.sum(photo)
+    geometry = jnp.sum(gc)
+
+    smooth_maps = smoothness_loss(depths_tgt[0], images_tgt, loss_config.smoothness_normalization)
+    terms["smooth/tgt"] = jnp.mean(smooth_maps[:B])
+    terms["smooth/ref"] = jnp.mean(smooth_maps[B:])
+    smooth = terms["smooth/tgt"] + terms["smooth/ref"]
+
+    total = (
+        loss_config.photometric_weight * photometric
+        + loss_config.geometry_weight * geometry
+        + loss_config.smoothness_weight * smooth
+    )
+    terms.update(photometric=photometric, geometry=geometry, smooth=smooth, total=total)
+    return total, terms
+
+
+def _predict_and_score(model, batch: Mapping[str, ArrayLike], loss_config: LossConfig):
+    target = jnp.asarray(batch["target"])
+    reference = jnp.asarray(batch["reference"])
+    K = jnp.asarray(batch["K"], target.dtype)
+    tgt_depths, ref_depths = predict_depths(
+        model.depth_net, target, reference, loss_config.num_scales
+    )
+    poses_fwd, poses_bwd = predict_poses(
+        model.pose_nets,
+        target,
+        reference,
+        tgt_depths[0],
+        ref_depths[0],
+        K,
+        order=loss_config.compose_order,
+    )
+    loss, terms = losses_from_predictions(
+        tgt_depths,
+        ref_depths,
+        poses_fwd,
+        poses_bwd,
+        {"target": target, "reference": reference, "K": K},
+        loss_config,
+    )
+    return loss, terms, ref_depths[0]
+
+
+def unsupervised_loss(
+    model, batch: Mapping[str, ArrayLike], loss_config: LossConfig
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """alpha_1 L^R + alpha_2 L^GC + alpha_3 L^smooth of one batch with an ``HRModel``.
+
+    Args:
+      model: an ``HRModel`` (``depth_net``, ``pose_nets``); in training mode its BatchNorm
+        statistics are updated (merge it with ``copy=True`` inside ``jax.grad``).
+      batch: ``target`` (B, H, W, 3) = frame t+1, ``reference`` (B, H, W, 3) = frame t,
+        ``K`` (B, 3, 3).
+      loss_config: ``LossConfig``.
+
+    Returns:
+      (scalar loss, dict of named scalar terms; see the module docstring).
+    """
+    loss, terms, _ = _predict_and_score(model, batch, loss_config)
+    return loss, terms
+
+
+def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step):
+    """(alpha_4-free) L_aug and its terms, computed only when the gate is on (jax.lax.cond)."""
+    augment_config = config.augment
+    order = config.loss.compose_order
+    gate_key, aug_key = jax.random.split(key)  # the gate's coin and the poses are independent
+    graphdef, pose_state = nnx.split(model.pose_nets)
+    args = (
+        pose_state,
+        model.w_t[...],
+        model.w_q[...],
+        jnp.asarray(batch["reference"]),
+        jax.lax.stop_gradient(ref_depth),
+        jnp.asarray(batch["K"], ref_depth.dtype),
+        aug_key,
+    )
+
+    def run(pose_state, w_t, w_q, image, depth, K, key):
+        pose_nets = nnx.merge(graphdef, pose_state)
+        loss, terms = augment.augmentation_loss(
+            pose_nets, w_t, w_q, image, depth, K, key, augment_config, order=order
+        )
+        return (loss, dict(terms)), nnx.state(pose_nets)
+
+    always_on = augment_config.probability >= 1.0 and (
+        augment_config.start_step <= 0
+        or (isinstance(step, int) and step >= augment_config.start_step)
+    )
+    if always_on:
+        (loss, terms), new_state = run(*args)
+        active = jnp.ones((), loss.dtype)
+    else:
+        out_shape = jax.eval_shape(run, *args)[0]
+
+        def skip(pose_state, *_):
+            zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
+            return zeros, pose_state
+
+        active = augment.augmentation_gate(gate_key, step, augment_config)
+        (loss, terms), new_state = jax.lax.cond(active, run, skip, *args)
+        active = active.astype(loss.dtype)
+    nnx.update(model.pose_nets, new_state)
+    named = {k if k.startswith("aug/") else f"aug/{k}": v for k, v in terms.items()}
+    return loss, active, named
+
+
+def total_loss(
+    model, batch: Mapping[str, ArrayLike], config: Config, key: jax.Array, step
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L = alpha_1 L^R + alpha_2 L^GC + alpha_3 L^smooth + alpha_4 L_aug (DESIGN 2.3, step 5).
+
+    L_aug (``hrjax.augment.augmentation_loss`` on the reference frame X^t with its finest
+    predicted depth, stop_gradient'ed) is added when ``config.augment.enabled``, ``step >=
+    config.augment.start_step`` and a Bernoulli(``config.augment.probability``) draw from ``key``
+    says so; ``jax.lax.cond`` skips its cost otherwise. ``step`` may be a traced integer.
+
+    Returns:
+      (scalar loss, terms): the terms of ``unsupervised_loss``, plus ``augment`` (L_aug, 0 when
+      skipped), ``augment/active`` (1.0 or 0.0) and ``aug/...`` when augmentation is enabled;
+      ``total`` is the full loss.
+    """
+    loss, terms, ref_depth = _predict_and_score(model, batch, config.loss)
+    terms["unsupervised"] = loss
+    if config.augment.enabled and config.loss.augment_weight != 0.0:
+        aug_loss, active, aug_terms = _augmentation(model, batch, ref_depth, config, key, step)
+        loss = loss + config.loss.augment_weight * aug_loss
+        terms.update(aug_terms)
+        terms["augment"] = aug_loss
+        terms["augment/active"] = active
+    terms["total"] = loss
+    return loss, terms
