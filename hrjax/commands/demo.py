@@ -1,0 +1,355 @@
+"""hrjax demo: the whole method on a fresh machine, in minutes, with nothing but the package.
+
+    hrjax demo [--workdir DIR] [--minutes N] [--config NAME] [--set key=value ...]
+
+1. renders the synthetic street: training drives into DIR/synthetic, a separate test drive
+   (another world seed, never trained on) into DIR/synthetic_test;
+2. evaluates the freshly initialised model (the one training starts from), a constant-depth /
+   zero-motion baseline, trains for --minutes (cpu_tiny: quarter-width networks, M = 2
+   PoseNets, 6-DoF augmentation) and evaluates the trained model;
+3. writes DIR/report.md, DIR/report.json ({"depth": {"untrained", "trained", "baseline"},
+   "pose": {...}}), DIR/depth.png, DIR/trajectory.png and DIR/loss.png.
+
+Depth: the Eigen-style protocol (Garg crop fractions, per-image median scaling, depth capped
+at 80) against the renderer's exact depth, averaged over the test frames. Pose: the chained
+trajectory against the exact poses, ATE after a 7-DoF alignment, RPE, the 5-frame snippet ATE
+and, when the drive covers 100 m, KITTI t_rel / r_rel. Running it again resumes training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hrjax.errors import HrjaxError
+
+HELP = "render the synthetic world, train a small model, write a report"
+
+DEFAULT_STEPS = 1_000_000  # the time budget stops training long before this
+TEST_SEED_OFFSET = 1000  # the test drive's world seed: config.data.synthetic_seed + this
+DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+POSE_KEYS = ("ate", "rpe_trans", "rpe_rot", "snippet_ate", "t_rel", "r_rel")
+MODELS = ("untrained", "trained", "baseline")
+# Applied before the user's --set: a few hundred CPU steps learn visibly faster at 5e-4 than at
+# the paper's 1e-4 (which is meant for 200k steps).
+DEMO_OVERRIDES = ("optim.learning_rate=5e-4",)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--workdir", default="hrjax_demo", metavar="DIR",
+                        help="where data, checkpoints and the report go (default ./hrjax_demo)")
+    parser.add_argument("--minutes", type=float, default=10.0, metavar="N",
+                        help="training time budget in minutes (default 10)")
+    parser.add_argument("--steps", type=int, metavar="N",
+                        help="stop at this many training steps even if time is left (default: the time budget)")
+    parser.add_argument("--config", default="cpu_tiny", metavar="NAME",
+                        help="shipped config name or file (default cpu_tiny)")
+    parser.add_argument("--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="override config values, e.g. data.height=32 data.synthetic_frames=10")
+    parser.add_argument("--test-frames", type=int, default=60, metavar="N",
+                        help="frames of the held-out test drive (default 60)")
+    parser.add_argument("--json", metavar="OUT.json", help="also write report.json's content here")
+    parser.add_argument("--no-progress", action="store_true", help="do not show progress bars")
+
+
+def demo_config(name: str, overrides, steps: int | None):
+    from hrjax.config import load_config
+
+    config = load_config(name, [*DEMO_OVERRIDES, *overrides])
+    if config.data.dataset != "synthetic":
+        raise HrjaxError(f"hrjax demo runs on the synthetic world; config {config.name!r} has data.dataset "
+                         f"{config.data.dataset!r}")
+    explicit_steps = any(o.split("=", 1)[0].strip() == "train.num_steps" for o in overrides)
+    num_steps = steps if steps is not None else (config.train.num_steps if explicit_steps else DEFAULT_STEPS)
+    if num_steps < 0:
+        raise HrjaxError(f"--steps {num_steps}: must be non-negative")
+    return config.replace(train=dataclasses.replace(config.train, num_steps=num_steps))
+
+
+def render_test_drive(config, workdir: Path, num_frames: int) -> Path:
+    """DIR/synthetic_test: one drive of another world seed (rendered once, atomically)."""
+    from hrjax.data.synthetic import write_dataset
+
+    root = workdir / "synthetic_test"
+    meta = root / "synthetic.json"
+    wanted = dict(frames=int(num_frames), height=config.data.height, width=config.data.width,
+                  seed=config.data.synthetic_seed + TEST_SEED_OFFSET)
+    if meta.is_file():
+        have = json.loads(meta.read_text())
+        if all(have.get(k) == v for k, v in wanted.items()):
+            return root
+        shutil.rmtree(root)
+    tmp = root.with_name(root.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_dataset(tmp, 1, num_frames, config.data.height, config.data.width, wanted["seed"])
+    tmp.rename(root)
+    return root
+
+
+@dataclasses.dataclass
+class TestDrive:
+    """The held-out drive: frames (N, H, W, 3), exact depth (N, H, W), poses (N, 4, 4), K (N, 3, 3)."""
+
+    images: np.ndarray
+    depths: np.ndarray
+    poses: np.ndarray
+    K: np.ndarray
+
+
+def load_test_drive(root: Path, height: int, width: int) -> TestDrive:
+    from hrjax.data import make_frame_reader, read_depth
+
+    reader = make_frame_reader("synthetic", root, height, width, sequence="00")
+    images = np.stack([reader[i] for i in range(len(reader))])
+    depths = np.stack([read_depth(root, "00", i) for i in range(len(reader))])
+    return TestDrive(images, depths, np.asarray(reader.poses), reader.K)
+
+
+def depth_scores(gt_depths: np.ndarray, pred_depths: np.ndarray) -> dict:
+    """Eigen-style metrics (Garg crop, median scaling, cap 80) averaged over frames."""
+    from hrjax.eval import depth_metrics, mean_depth_metrics
+
+    return mean_depth_metrics([depth_metrics(gt, pred) for gt, pred in zip(gt_depths, pred_depths)])
+
+
+def evaluate_model(predictor, drive: TestDrive) -> tuple[dict, dict, np.ndarray, np.ndarray]:
+    """(depth metrics, pose metrics, predicted depths, predicted camera-to-world trajectory)."""
+    from hrjax.eval.odometry import chain_relative_poses
+    from hrjax.inference import trajectory_metrics
+
+    depths = predictor.predict_depth(drive.images)
+    T_ref_from_tgt = predictor.predict_poses(drive.images[1:], drive.images[:-1], drive.K[1:])
+    trajectory = chain_relative_poses(T_ref_from_tgt.astype(np.float64))
+    return depth_scores(drive.depths, depths), trajectory_metrics(drive.poses, trajectory), depths, trajectory
+
+
+class _TimeUp(Exception):
+    """Raised by ``_DeadlineSource`` when the time budget is spent (train() checkpoints at exit)."""
+
+
+class _DeadlineSource:
+    """A pair source that stops handing out examples after ``deadline`` (time.perf_counter())."""
+
+    def __init__(self, source, deadline: float):
+        self.source, self.deadline = source, deadline
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def load(self, index: int, flip: bool = False):
+        if time.perf_counter() > self.deadline:
+            raise _TimeUp()
+        return self.source.load(index, flip)
+
+
+def train_for(config, workdir: Path, seconds: float, progress: bool) -> int:
+    """Trains until ``config.train.num_steps`` or until ``seconds`` have passed; returns the step.
+
+    Uses train(max_seconds=...) where the train loop has it; otherwise stops the data source at
+    the deadline (the loop checkpoints the last completed step on the way out).
+    """
+    from hrjax.train.loop import build_source, train
+
+    if "max_seconds" in inspect.signature(train).parameters:
+        return train(config, workdir, progress=progress, max_seconds=seconds).step
+    source = _DeadlineSource(build_source(config, workdir), time.perf_counter() + seconds)
+    try:
+        return train(config, workdir, progress=progress, source=source).step
+    except _TimeUp:
+        return -1  # the newest checkpoint tells the step
+
+
+def _fmt(value) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "-"
+    return f"{value:.4f}" if abs(value) < 100 else f"{value:.1f}"
+
+
+def improvement(report: dict) -> dict:
+    """Relative abs_rel reduction of the trained model against the untrained one and the baseline."""
+    depth = report["depth"]
+    trained = depth["trained"]["abs_rel"]
+    return {
+        "abs_rel_vs_untrained": 1.0 - trained / depth["untrained"]["abs_rel"],
+        "abs_rel_vs_baseline": 1.0 - trained / depth["baseline"]["abs_rel"],
+        "trained_beats_untrained": trained < depth["untrained"]["abs_rel"],
+        "trained_beats_baseline": trained < depth["baseline"]["abs_rel"],
+    }
+
+
+def markdown_report(report: dict) -> str:
+    meta = report["run"]
+    lines = [
+        "# hrjax demo",
+        "",
+        f"Config `{meta['config']}` ({meta['height']}x{meta['width']}, width x{meta['model_width']}, "
+        f"M = {meta['num_pose_nets']} PoseNets, augmentation {'on' if meta['augment'] else 'off'}); "
+        f"{meta['steps']} training steps in {meta['train_seconds'] / 60:.1f} min on "
+        f"{meta['train_sequences']} synthetic drives of {meta['train_frames']} frames. Evaluated on a held-out drive "
+        f"of {meta['test_frames']} frames ({meta['test_path_length']:.1f} m) from another world seed.",
+        "",
+        "## Depth (Garg crop, per-image median scaling, depth < 80, exact ground truth)",
+        "",
+        "| model | " + " | ".join(DEPTH_KEYS) + " |",
+        "|---" * (len(DEPTH_KEYS) + 1) + "|",
+    ]
+    labels = {"untrained": "untrained (initial weights)", "trained": "trained",
+              "baseline": "baseline (constant depth / zero motion)"}
+    for name in MODELS:
+        row = report["depth"][name]
+        lines.append(f"| {labels[name]} | " + " | ".join(_fmt(row.get(k)) for k in DEPTH_KEYS) + " |")
+    pose_keys = [k for k in POSE_KEYS if any(k in report["pose"][m] for m in MODELS)]
+    lines += [
+        "",
+        f"## Pose (trajectory chained from consecutive frames; ATE after {report['pose']['trained']['align']} "
+        "alignment, metres; RPE per frame, m / deg; 5-frame snippet ATE, m)",
+        "",
+        "| model | " + " | ".join(pose_keys) + " |",
+        "|---" * (len(pose_keys) + 1) + "|",
+    ]
+    for name in MODELS:
+        row = report["pose"][name]
+        lines.append(f"| {labels[name]} | " + " | ".join(_fmt(row.get(k)) for k in pose_keys) + " |")
+    gain = report["summary"]
+    verdict = "beats" if gain["trained_beats_untrained"] and gain["trained_beats_baseline"] else "does NOT beat"
+    lines += [
+        "",
+        f"The trained model {verdict} the untrained model and the constant-depth baseline on depth: abs_rel "
+        f"{_fmt(report['depth']['trained']['abs_rel'])} vs {_fmt(report['depth']['untrained']['abs_rel'])} "
+        f"(untrained, {100 * gain['abs_rel_vs_untrained']:+.1f}% lower) and "
+        f"{_fmt(report['depth']['baseline']['abs_rel'])} (baseline, {100 * gain['abs_rel_vs_baseline']:+.1f}% lower).",
+        "",
+        "Monocular depth and translation are up to scale: depth is median-scaled per image, trajectories "
+        "are aligned with a similarity. The zero-motion baseline's aligned ATE is the spread of the true positions.",
+        "",
+        "![depth](depth.png)",
+        "",
+        "![trajectories](trajectory.png)",
+        "",
+        "![loss](loss.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _sample_indices(n: int, count: int = 4) -> list[int]:
+    return sorted(set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()))
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.minutes <= 0:
+        raise HrjaxError(f"--minutes {args.minutes}: must be positive")
+    if args.test_frames < 6:
+        raise HrjaxError(f"--test-frames {args.test_frames}: at least 6 frames (5-frame snippets)")
+    workdir = Path(args.workdir).absolute()
+    if workdir.exists() and not workdir.is_dir():
+        raise HrjaxError(f"--workdir {workdir}: exists and is not a folder")
+    config = demo_config(args.config, args.overrides, args.steps)
+    progress = not args.no_progress
+    started = time.perf_counter()
+
+    from hrjax import viz
+    from hrjax.inference import fresh_predictor, identity_trajectory, load_predictor, trajectory_metrics
+    from hrjax.train.loop import METRICS_FILE, ensure_synthetic
+
+    print(f"[1/4] rendering the synthetic world into {workdir} "
+          f"({config.data.synthetic_sequences} training drives x {config.data.synthetic_frames} frames, "
+          f"1 test drive x {args.test_frames}, {config.data.width}x{config.data.height})", flush=True)
+    workdir.mkdir(parents=True, exist_ok=True)
+    ensure_synthetic(config, workdir)
+    test_root = render_test_drive(config, workdir, args.test_frames)
+    drive = load_test_drive(test_root, config.data.height, config.data.width)
+
+    print("[2/4] evaluating the untrained model and the baselines", flush=True)
+    predictor = fresh_predictor(config)
+    untrained_depth, untrained_pose, untrained_depths, untrained_traj = evaluate_model(predictor, drive)
+    baseline_depth = depth_scores(drive.depths, np.ones_like(drive.depths))
+    baseline_traj = identity_trajectory(len(drive.poses))
+    baseline_pose = trajectory_metrics(drive.poses, baseline_traj)
+
+    print(f"[3/4] training for up to {args.minutes:g} min (config {config.name}; Ctrl-C stops and reports)",
+          flush=True)
+    train_start = time.perf_counter()
+    try:
+        steps = train_for(config, workdir, args.minutes * 60.0, progress)
+    except KeyboardInterrupt:
+        print("training interrupted; reporting the last checkpoint", flush=True)
+        steps = -1
+    train_seconds = time.perf_counter() - train_start
+
+    print("[4/4] evaluating the trained model and writing the report", flush=True)
+    predictor.use_weights(load_predictor(workdir, config=config))  # reuses the compiled functions
+    steps = predictor.step if steps < 0 else steps
+    trained_depth, trained_pose, trained_depths, trained_traj = evaluate_model(predictor, drive)
+
+    report = {
+        "depth": {"untrained": untrained_depth, "trained": trained_depth, "baseline": baseline_depth},
+        "pose": {"untrained": untrained_pose, "trained": trained_pose, "baseline": baseline_pose},
+        "run": {
+            "config": config.name, "height": config.data.height, "width": config.data.width,
+            "model_width": config.model.width, "num_pose_nets": config.model.num_pose_nets,
+            "augment": config.augment.enabled, "steps": int(steps), "train_seconds": train_seconds,
+            "minutes_budget": args.minutes, "train_sequences": config.data.synthetic_sequences,
+            "train_frames": config.data.synthetic_frames, "test_frames": len(drive.images),
+            "test_seed": config.data.synthetic_seed + TEST_SEED_OFFSET,
+            "test_path_length": trained_pose["path_length"], "workdir": str(workdir),
+        },
+    }
+    report["summary"] = improvement(report)
+
+    frames = _sample_indices(len(drive.images))
+    viz.plot_depth_panel(
+        workdir / "depth.png", [drive.images[i] for i in frames],
+        {"exact depth": [drive.depths[i] for i in frames],
+         "untrained": [untrained_depths[i] for i in frames],
+         "trained": [trained_depths[i] for i in frames]},
+        title="held-out test drive",
+    )
+    similarity = {name: _similarity_aligned(drive.poses, traj) for name, traj in
+                  (("untrained", untrained_traj), ("trained", trained_traj))}
+    viz.plot_trajectories(workdir / "trajectory.png",
+                          {"ground truth": np.linalg.inv(drive.poses[0]) @ drive.poses, **similarity, "zero motion": baseline_traj},
+                          title="test drive from above (predictions 7-DoF aligned)")
+    metrics_path = workdir / METRICS_FILE
+    rows = viz.read_metrics(metrics_path) if metrics_path.exists() else []
+    if rows:
+        keys = ["loss"] + [k for k in ("photometric", "geometry", "smooth", "augment") if k in rows[-1]]
+        viz.plot_loss_curve(workdir / "loss.png", rows, keys)
+    else:
+        viz.plot_loss_curve(workdir / "loss.png", [{"step": 0, "loss": float("nan")}])
+
+    text = json.dumps(report, indent=2) + "\n"
+    (workdir / "report.json").write_text(text)
+    (workdir / "report.md").write_text(markdown_report(report))
+    if args.json:
+        Path(args.json).write_text(text)
+    _print_summary(report)
+    print(f"report: {workdir / 'report.md'} ({time.perf_counter() - started:.0f} s in all)")
+    return 0
+
+
+def _similarity_aligned(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """The prediction re-based to the ground truth's first frame, its positions 7-DoF aligned (for plots)."""
+    from hrjax.inference import align_trajectory
+
+    return align_trajectory(np.linalg.inv(gt[0]) @ gt, np.linalg.inv(pred[0]) @ pred, "7dof")
+
+
+def _print_summary(report: dict) -> None:
+    print("  depth      " + " ".join(f"{k:>9}" for k in DEPTH_KEYS))
+    for name in MODELS:
+        print(f"  {name:<10} " + " ".join(f"{_fmt(report['depth'][name][k]):>9}" for k in DEPTH_KEYS))
+    keys = [k for k in ("ate", "rpe_trans", "rpe_rot", "snippet_ate") if k in report["pose"]["trained"]]
+    print("  pose       " + " ".join(f"{k:>11}" for k in keys))
+    for name in MODELS:
+        print(f"  {name:<10} " + " ".join(f"{_fmt(report['pose'][name].get(k)):>11}" for k in keys))
+    gain = report["summary"]
+    print(f"  trained abs_rel is {100 * gain['abs_rel_vs_untrained']:.1f}% below the untrained model's and "
+          f"{100 * gain['abs_rel_vs_baseline']:.1f}% below the constant-depth baseline's")

@@ -1,0 +1,368 @@
+"""Running a trained model: load a work directory's newest checkpoint, predict depth and poses.
+
+    predictor = load_predictor("runs/demo")            # config from DIR/config.json
+    depth = predictor.predict_depth(images)             # (B, H, W), finest scale, 1 / disparity
+    T_ref_from_tgt = predictor.predict_poses(target, reference, K)   # (B, 4, 4), whole chain
+    result = predict_sequence(predictor, reader)        # every frame of a FrameReader + trajectory
+
+Images are resized to the config's ``data.height`` x ``data.width`` by the frame readers; the
+predictor itself takes (B, H, W, 3) float32 in [0, 1] at that size. Batches are padded to a
+fixed size, so each function compiles once. Monocular depth and translation are up to scale.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from hrjax.config import Config
+from hrjax.errors import HrjaxError
+
+
+@dataclasses.dataclass
+class Predictor:
+    """An HRModel in eval mode with jitted, fixed-batch predictors.
+
+    config: the run's config; step: the checkpoint's step (0 for a fresh model); workdir: where
+    it came from (None for a fresh model); batch_size: the compiled batch.
+    """
+
+    config: Config
+    model: object
+    step: int
+    workdir: Path | None
+    batch_size: int = 4
+
+    def __post_init__(self):
+        import jax
+        from flax import nnx
+
+        from hrjax.refinement import refine_poses
+
+        self.model.eval()
+        graphdef, state = nnx.split(self.model)
+        self._state = state
+        order = self.config.loss.compose_order
+
+        def depth_fn(state, images):
+            model = nnx.merge(graphdef, state)
+            return 1.0 / model.depth_net(images)[0]
+
+        def poses_fn(state, target, reference, K):
+            model = nnx.merge(graphdef, state)
+            tgt_depth = 1.0 / model.depth_net(target)[0]
+            return refine_poses(list(model.pose_nets), target, reference, tgt_depth, K, order=order)[-1]
+
+        self._depth = jax.jit(depth_fn)
+        self._poses = jax.jit(poses_fn)
+
+    def use_weights(self, other: "Predictor") -> None:
+        """Takes ``other``'s weights (same config) and keeps this predictor's compiled functions."""
+        from flax import nnx
+
+        _, state = nnx.split(other.model)
+        if jax_structure(state) != jax_structure(self._state):
+            raise HrjaxError("use_weights: the other predictor's model has another structure")
+        self.model, self._state, self.step, self.workdir = other.model, state, other.step, other.workdir
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) the networks run at."""
+        return self.config.data.height, self.config.data.width
+
+    def _check(self, images: np.ndarray, name: str) -> np.ndarray:
+        images = np.asarray(images, np.float32)
+        if images.ndim != 4 or images.shape[1:] != (*self.image_size, 3):
+            raise HrjaxError(
+                f"{name}: expected (B, {self.image_size[0]}, {self.image_size[1]}, 3) images, got {images.shape}"
+            )
+        return images
+
+    def _batched(self, fn: Callable, *arrays: np.ndarray) -> np.ndarray:
+        """Runs ``fn(state, *chunk)`` on fixed-size chunks (the last one padded by repetition)."""
+        total = len(arrays[0])
+        outputs = []
+        for start in range(0, total, self.batch_size):
+            chunk = [a[start : start + self.batch_size] for a in arrays]
+            n = len(chunk[0])
+            if n < self.batch_size:
+                chunk = [np.concatenate([c, np.repeat(c[-1:], self.batch_size - n, axis=0)]) for c in chunk]
+            outputs.append(np.asarray(fn(self._state, *chunk))[:n])
+        return np.concatenate(outputs) if outputs else np.zeros((0,))
+
+    def predict_depth(self, images) -> np.ndarray:
+        """(B, H, W, 3) images -> (B, H, W) float32 depth of the finest scale (1 / disparity)."""
+        return self._batched(self._depth, self._check(images, "predict_depth"))
+
+    def predict_poses(self, target, reference, K) -> np.ndarray:
+        """(B, 4, 4) T_ref_from_tgt from the whole PoseNet chain (virtual views use the target's
+        predicted depth). target, reference (B, H, W, 3); K (B, 3, 3) at the network size."""
+        target = self._check(target, "predict_poses target")
+        reference = self._check(reference, "predict_poses reference")
+        K = np.asarray(K, np.float32)
+        if K.shape != (len(target), 3, 3) or len(reference) != len(target):
+            raise HrjaxError(
+                f"predict_poses: {len(target)} targets, {len(reference)} references, K {K.shape}"
+            )
+        return self._batched(self._poses, target, reference, K)
+
+
+def jax_structure(tree):
+    import jax
+
+    return jax.tree.structure(tree), [(x.shape, x.dtype) for x in jax.tree.leaves(tree)]
+
+
+def _fresh_model(config: Config, seed: int):
+    from hrjax.train.state import build_model
+
+    return build_model(config.model, seed=seed, axis_name=None)
+
+
+def fresh_predictor(config: Config, *, batch_size: int = 4) -> Predictor:
+    """The untrained model of ``config`` (initialised from ``config.train.seed``, as training starts)."""
+    return Predictor(config, _fresh_model(config, config.train.seed), 0, None, batch_size)
+
+
+def read_run_config(workdir: str | Path) -> Config:
+    """The Config of a work directory (DIR/config.json); HrjaxError naming what is missing."""
+    from hrjax.config import from_dict
+    from hrjax.train.checkpoint import CONFIG_FILE, read_workdir_config
+
+    workdir = Path(workdir)
+    if not workdir.exists():
+        raise HrjaxError(f"checkpoint directory not found: {workdir}")
+    if not workdir.is_dir():
+        raise HrjaxError(f"--checkpoint must be a work directory (with config.json and checkpoints/), got the file {workdir}")
+    data = read_workdir_config(workdir)
+    if data is None:
+        raise HrjaxError(f"{workdir}: no {CONFIG_FILE}; is this a work directory of hrjax train or hrjax demo?")
+    try:
+        return from_dict(data)
+    except HrjaxError as err:
+        raise HrjaxError(f"{workdir / CONFIG_FILE}: {err}") from None
+    except (TypeError, AttributeError) as err:
+        raise HrjaxError(f"{workdir / CONFIG_FILE}: not an hrjax config ({err})") from None
+
+
+def load_predictor(workdir: str | Path, *, step: int | None = None, batch_size: int = 4,
+                   config: Config | None = None) -> Predictor:
+    """The model of a work directory's newest checkpoint (or ``step``), in eval mode.
+
+    The config comes from DIR/config.json unless given; a checkpoint whose arrays do not match
+    that config's model is an HrjaxError naming the work directory and what differs.
+    """
+    import jax
+    from flax import nnx
+
+    from hrjax.train.checkpoint import CHECKPOINT_DIR, Checkpointer
+    from hrjax.train.state import abstract_train_state
+
+    workdir = Path(workdir).absolute()
+    config = read_run_config(workdir) if config is None else config
+    if not (workdir / CHECKPOINT_DIR).is_dir():
+        raise HrjaxError(f"{workdir}: no {CHECKPOINT_DIR}/ folder (train first: hrjax train --workdir {workdir})")
+    checkpointer = Checkpointer(workdir, keep=max(1, config.train.keep_checkpoints), async_save=False)
+    try:
+        if checkpointer.latest_step() is None:
+            raise HrjaxError(f"{workdir}: no checkpoint in {workdir / CHECKPOINT_DIR}")
+        if step is not None and step not in checkpointer.all_steps():
+            raise HrjaxError(
+                f"{workdir}: no checkpoint at step {step} (have {', '.join(map(str, checkpointer.all_steps()))})"
+            )
+        _, template = abstract_train_state(config)
+        state, meta = checkpointer.restore(template, config, step=step)
+    finally:
+        checkpointer.close()
+    # Eval-mode BatchNorm uses the running statistics: no collective axis is needed here.
+    graphdef, _, _ = nnx.split(nnx.eval_shape(lambda: _fresh_model(config, 0)), nnx.Param, nnx.BatchStat)
+    model = nnx.merge(graphdef, jax.device_get(state.params), jax.device_get(state.batch_stats))
+    return Predictor(config, model, int(meta["step"]), workdir, batch_size)
+
+
+@dataclasses.dataclass
+class SequencePrediction:
+    """depths (N, H, W) float32 (None when not kept); T_ref_from_tgt (N-1, 4, 4) of the pairs
+    (t, t+1); poses (N, 4, 4) camera-to-world chained from frame 0 (identity)."""
+
+    depths: np.ndarray | None
+    T_ref_from_tgt: np.ndarray
+    poses: np.ndarray
+
+
+def iterate_sequence(predictor: Predictor, reader, *, limit: int | None = None
+                     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Yields (frame indices (b,), images (b, H, W, 3), depths (b, H, W), T_ref_from_tgt (b, 4, 4))
+    per batch of consecutive frames; the motion of frame i is T_{i-1 <- i} (identity for frame 0).
+    """
+    total = len(reader) if limit is None else min(int(limit), len(reader))
+    previous = None
+    for images, K, indices in reader.batches(predictor.batch_size):
+        keep = indices < total
+        if not keep.any():
+            break
+        images, K, indices = images[keep], K[keep], indices[keep]
+        depths = predictor.predict_depth(images)
+        motions = np.tile(np.eye(4, dtype=np.float32), (len(images), 1, 1))
+        references = np.concatenate([previous[None], images[:-1]]) if previous is not None else images[:-1]
+        targets = images if previous is not None else images[1:]
+        target_K = K if previous is not None else K[1:]
+        if len(targets):
+            motions[len(images) - len(targets):] = predictor.predict_poses(targets, references, target_K)
+        previous = images[-1]
+        yield indices, images, depths, motions
+
+
+def predict_sequence(predictor: Predictor, reader, *, keep_depths: bool = True, limit: int | None = None,
+                     progress: bool = False) -> SequencePrediction:
+    """Depth of every frame and the trajectory chained from the consecutive pairs (t, t+1)."""
+    from hrjax.eval.odometry import chain_relative_poses
+
+    total = len(reader) if limit is None else min(int(limit), len(reader))
+    depths, motions = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="predict", unit="frame")
+    try:
+        for _, _, batch_depths, batch_motions in iterate_sequence(predictor, reader, limit=limit):
+            if keep_depths:
+                depths.append(batch_depths)
+            motions.append(batch_motions)
+            if bar is not None:
+                bar.update(len(batch_depths))
+    finally:
+        if bar is not None:
+            bar.close()
+    T = np.concatenate(motions)[1:].astype(np.float64)
+    return SequencePrediction(np.concatenate(depths) if keep_depths else None, T, chain_relative_poses(T))
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics of short trajectories (the synthetic world's, KITTI snippets)
+
+SHORT_ALIGN_MODES = ("7dof", "scale")
+
+
+def align_trajectory(gt_poses: np.ndarray, pred_poses: np.ndarray, align: str) -> np.ndarray:
+    """The prediction after the best alignment of its positions to the ground truth's.
+
+    "7dof": Umeyama similarity (rotation, translation, scale); "scale": least-squares scale.
+    A prediction that does not move (zero spread) gets the limit of the fit, scale 0: every
+    position at the best constant (the mean for 7dof, the common first position for scale).
+    """
+    from hrjax.eval.odometry import least_squares_scale, umeyama_alignment
+
+    gt_xyz, pred_xyz = gt_poses[:, :3, 3], pred_poses[:, :3, 3]
+    aligned = np.array(pred_poses, np.float64, copy=True)
+    if align == "scale":
+        scale = least_squares_scale(pred_xyz, gt_xyz) if np.sum(pred_xyz**2) > 0 else 0.0
+        aligned[:, :3, 3] = scale * pred_xyz
+        return aligned
+    if np.sum((pred_xyz - pred_xyz.mean(0)) ** 2) == 0.0:
+        aligned[:, :3, 3] = gt_xyz.mean(0)
+        return aligned
+    rot, trans, scale = umeyama_alignment(pred_xyz, gt_xyz, with_scale=True)
+    aligned[:, :3, 3] *= scale
+    similarity = np.eye(4)
+    similarity[:3, :3], similarity[:3, 3] = rot, trans
+    return similarity @ aligned
+
+
+def _chain_xyz(motions: np.ndarray) -> np.ndarray:
+    current, xyz = np.eye(4), [np.zeros(3)]
+    for motion in motions:
+        current = current @ motion
+        xyz.append(current[:3, 3].copy())
+    return np.asarray(xyz)
+
+
+def _snippet_ate(gt: np.ndarray, pred: np.ndarray, track_length: int = 5) -> tuple[float, float]:
+    """SfMLearner's 5-frame ATE (as hrjax.eval.snippet_ate), with the scale-0 limit for snippets
+    whose prediction does not move."""
+    from hrjax.eval.odometry import snippet_ate
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean, std = snippet_ate(gt, pred, track_length)
+    if np.isfinite(mean):
+        return mean, std
+    inv = np.linalg.inv
+    gt_m = inv(inv(gt[:-1]) @ gt[1:])
+    pred_m = inv(inv(pred[:-1]) @ pred[1:])
+    errors = []
+    for i in range(len(gt) - 1):
+        g = _chain_xyz(gt_m[i : i + track_length - 1])
+        p = _chain_xyz(pred_m[i : i + track_length - 1])
+        p = p + (g[0] - p[0])
+        denominator = np.sum(p**2)
+        scale = np.sum(g * p) / denominator if denominator > 0 else 0.0
+        errors.append(np.sqrt(np.sum((p * scale - g) ** 2)) / len(g))
+    return float(np.mean(errors)), float(np.std(errors))
+
+
+def trajectory_metrics(gt_poses, pred_poses, align: str = "7dof") -> dict:
+    """ATE and RPE (after ``align``: "7dof" Umeyama with scale, or "scale"), the 5-frame snippet ATE
+    and, when the ground truth covers at least 100 m, KITTI t_rel / r_rel (same alignment).
+
+    Both (N, 4, 4) camera-to-world at the same frames, re-based to their first frame.
+    """
+    from hrjax.eval.odometry import (
+        SEGMENT_LENGTHS,
+        absolute_trajectory_error,
+        evaluate_odometry,
+        rebase,
+        relative_pose_errors,
+        trajectory_distances,
+    )
+
+    if align not in SHORT_ALIGN_MODES:
+        raise HrjaxError(f"unknown alignment {align!r}; choose one of {', '.join(SHORT_ALIGN_MODES)}")
+    gt = np.asarray(gt_poses, np.float64)
+    pred = np.asarray(pred_poses, np.float64)
+    if gt.shape != pred.shape or gt.ndim != 3 or len(gt) < 2:
+        raise HrjaxError(f"trajectory metrics need two (N >= 2, 4, 4) trajectories, got {gt.shape} and {pred.shape}")
+    gt = rebase(gt, gt[0])
+    pred = rebase(pred, pred[0])
+    frames = np.arange(len(gt))
+    aligned = align_trajectory(gt, pred, align)
+    rpe_trans, rpe_rot = relative_pose_errors(gt, aligned, frames)
+    snippet, snippet_std = _snippet_ate(gt, pred)
+    metrics = {
+        "align": align,
+        "num_frames": int(len(gt)),
+        "path_length": float(trajectory_distances(gt[:, :3, 3])[-1]),
+        "ate": absolute_trajectory_error(gt[:, :3, 3], aligned[:, :3, 3]),
+        "rpe_trans": float(np.mean(rpe_trans)),
+        "rpe_rot": float(np.mean(rpe_rot)),
+        "snippet_ate": snippet,
+        "snippet_ate_std": snippet_std,
+    }
+    if metrics["path_length"] > min(SEGMENT_LENGTHS) and np.sum((pred[:, :3, 3] - pred[0, :3, 3]) ** 2) > 0:
+        kitti_align = "7dof" if align == "7dof" else "scale"
+        result = evaluate_odometry(gt, pred, kitti_align)
+        metrics["t_rel"] = result.metrics["t_rel"]
+        metrics["r_rel"] = result.metrics["r_rel"]
+    return metrics
+
+
+def identity_trajectory(num_frames: int) -> np.ndarray:
+    """(N, 4, 4) the zero-motion baseline: the camera never moves."""
+    return np.tile(np.eye(4), (int(num_frames), 1, 1))
+
+
+__all__ = [
+    "Predictor",
+    "align_trajectory",
+    "SequencePrediction",
+    "fresh_predictor",
+    "identity_trajectory",
+    "iterate_sequence",
+    "load_predictor",
+    "predict_sequence",
+    "read_run_config",
+    "trajectory_metrics",
+]
