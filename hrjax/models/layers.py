@@ -106,17 +106,100 @@ class ConvBlock(nnx.Module):
         return jax.nn.elu(self.conv(x))
 
 
-def max_pool_3x3_s2(x: ArrayLike) -> jax.Array:
-    """3x3 max-pool, stride 2, padding 1 with -inf (torch.nn.MaxPool2d(3, 2, 1))."""
+def _shift(x: jax.Array, axis: int, step: int, fill: float) -> jax.Array:
+    """x[i + step] along ``axis`` (step = -1 or 1), ``fill`` where that falls outside."""
+    edge = jnp.full_like(jax.lax.slice_in_dim(x, 0, 1, axis=axis), fill)
+    if step < 0:
+        return jnp.concatenate([edge, jax.lax.slice_in_dim(x, 0, x.shape[axis] - 1, axis=axis)], axis)
+    return jnp.concatenate([jax.lax.slice_in_dim(x, 1, x.shape[axis], axis=axis), edge], axis)
+
+
+# Window offset d = 0, 1, 2 of output o reads input 2o - 1 + d: (parity, shift) of that input.
+_OFFSETS = ((1, -1), (0, 0), (1, 0))
+
+
+def _pool_planes(x: jax.Array) -> list[list[jax.Array]]:
+    """(B, H, W, C), H and W even -> planes[py][px] = x[:, py::2, px::2] (B, H/2, W/2, C)."""
+    b, h, w, c = x.shape
+    xr = x.reshape(b, h // 2, 2, w // 2, 2, c)
+    return [[xr[:, :, py, :, px, :] for px in range(2)] for py in range(2)]
+
+
+def _pool_window(planes, dy: int, dx: int) -> jax.Array:
+    """The input each output sees at window offset (dy, dx); -inf outside the image."""
+    (py, sy), (px, sx) = _OFFSETS[dy], _OFFSETS[dx]
+    view = planes[py][px]
+    if sx:
+        view = _shift(view, 2, sx, -jnp.inf)
+    if sy:
+        view = _shift(view, 1, sy, -jnp.inf)
+    return view
+
+
+def _reduce_window_max_pool(x: jax.Array) -> jax.Array:
     # A Python -inf init lets lax recognise the max monoid (reduce_window_max, differentiable).
     return jax.lax.reduce_window(
-        jnp.asarray(x),
+        x,
         -jnp.inf,
         jax.lax.max,
         window_dimensions=(1, 3, 3, 1),
         window_strides=(1, 2, 2, 1),
         padding=((0, 0), (1, 1), (1, 1), (0, 0)),
     )
+
+
+def max_pool_3x3_s2(x: ArrayLike) -> jax.Array:
+    """3x3 max-pool, stride 2, padding 1 with -inf (torch.nn.MaxPool2d(3, 2, 1)).
+
+    The gradient goes to the first maximum of each window in row-major order (select-and-scatter's
+    and torch's rule). For even H and W it is built from the 4 stride-2 planes of the input with
+    fused elementwise ops: ``reduce_window``'s select-and-scatter backward on CPU was 10x slower
+    than torch's max-pool backward.
+    """
+    x = jnp.asarray(x)
+    if x.ndim != 4 or x.shape[1] % 2 or x.shape[2] % 2:
+        return _reduce_window_max_pool(x)
+    return _max_pool_even(x)
+
+
+@jax.custom_vjp
+def _max_pool_even(x: jax.Array) -> jax.Array:
+    planes = _pool_planes(x)
+    y = _pool_window(planes, 0, 0)
+    for k in range(1, 9):
+        y = jnp.maximum(y, _pool_window(planes, *divmod(k, 3)))
+    return y
+
+
+def _max_pool_even_fwd(x):
+    y = _max_pool_even(x)
+    return y, (x, y)
+
+
+def _max_pool_even_bwd(residuals, cotangent):
+    x, y = residuals
+    planes = _pool_planes(x)
+    zero = jnp.zeros((), cotangent.dtype)
+    taken = jnp.zeros(y.shape, bool)
+    grads = [[None, None], [None, None]]
+    for k in range(9):
+        dy, dx = divmod(k, 3)
+        first = (_pool_window(planes, dy, dx) == y) & ~taken
+        taken = taken | first
+        contribution = jnp.where(first, cotangent, zero)
+        (py, sy), (px, sx) = _OFFSETS[dy], _OFFSETS[dx]
+        # Output o read input o + s of its plane, so input i gets the cotangent of output i - s.
+        if sy:
+            contribution = _shift(contribution, 1, -sy, 0.0)
+        if sx:
+            contribution = _shift(contribution, 2, -sx, 0.0)
+        grads[py][px] = contribution if grads[py][px] is None else grads[py][px] + contribution
+    b, h, w, c = x.shape
+    rows = [jnp.stack(grads[py], axis=3) for py in range(2)]  # (B, H/2, W/2, 2, C)
+    return (jnp.stack(rows, axis=2).reshape(b, h, w, c),)
+
+
+_max_pool_even.defvjp(_max_pool_even_fwd, _max_pool_even_bwd)
 
 
 def upsample_nearest_x2(x: ArrayLike) -> jax.Array:

@@ -1,0 +1,189 @@
+"""Benchmark the networks: ResNet18 encoder, DepthNet and PoseNet forward+backward against PyTorch.
+
+The PyTorch side is ``torch_reference.py`` (hand-written equivalents, NCHW, eager), run when torch
+is installed. Both sides run in training mode (BatchNorm batch statistics) and differentiate a
+fixed linear functional of every output with respect to all parameters; the input is data.
+hrjax and the reference are timed interleaved (one call of each per round), so the load of a
+shared machine hits both alike; medians after warm-up, compile time reported separately.
+
+    python benchmarks/bench_networks.py [--shapes 128x416 256x832] [--batch 4] [--quick] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import Row, format_table, machine_summary, write_json  # noqa: E402
+
+from hrjax.models import DepthNet, PoseNet, ResNet18Encoder, count_params  # noqa: E402
+
+try:  # torch is optional: without it only the hrjax columns are filled
+    import torch
+
+    import torch_reference
+except ImportError:  # pragma: no cover - depends on the machine
+    torch = None
+    torch_reference = None
+
+
+def load_average() -> str:
+    """The 1-minute load average of the machine (noise indicator), as text."""
+    try:
+        return f"{os.getloadavg()[0]:.2f}"
+    except OSError:  # pragma: no cover
+        return "?"
+
+
+def time_interleaved(
+    fns: Sequence[Callable[[], object] | None], *, warmup: int = 2, repeats: int = 10, min_time_s: float = 0.0
+) -> list[float]:
+    """Median wall time (ms) of each callable, timed round-robin (one call of each per round).
+
+    JAX results are blocked on inside the timed region; ``None`` entries give NaN.
+    """
+    live = [(i, f) for i, f in enumerate(fns) if f is not None]
+    for _ in range(warmup):
+        for _, f in live:
+            jax.block_until_ready(f())
+    times: dict[int, list[float]] = {i: [] for i, _ in live}
+    start_all = time.perf_counter()
+    rounds = 0
+    while rounds < repeats or (time.perf_counter() - start_all < min_time_s and rounds < 10 * repeats):
+        for i, f in live:
+            start = time.perf_counter()
+            jax.block_until_ready(f())
+            times[i].append((time.perf_counter() - start) * 1e3)
+        rounds += 1
+    return [statistics.median(times[i]) if i in times else math.nan for i in range(len(fns))]
+
+
+def _functional(outputs) -> jax.Array:
+    """A fixed linear functional of the outputs (each weighted by 1/sqrt(size))."""
+    outs = outputs if isinstance(outputs, (tuple, list)) else (outputs,)
+    return sum(jnp.sum(o) * (1.0 / math.sqrt(o.size)) for o in outs)
+
+
+def jax_forward_backward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], object]:
+    """A jitted closure: training-mode forward, gradient of ``_functional`` w.r.t. all Params."""
+    net.train()
+    graphdef, params, rest = nnx.split(net, nnx.Param, ...)
+
+    def loss(params, rest, *inputs):
+        model = nnx.merge(graphdef, params, rest, copy=True)
+        return _functional(model(*inputs)), nnx.state(model, nnx.BatchStat)
+
+    grad_fn = jax.jit(jax.grad(loss, has_aux=True))
+    return lambda: grad_fn(params, rest, *inputs)
+
+
+def jax_forward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], object]:
+    """A jitted closure: evaluation-mode forward (running statistics)."""
+    net.eval()
+    graphdef, state = nnx.split(net)
+    apply = jax.jit(lambda state, *inputs: nnx.merge(graphdef, state)(*inputs))
+    return lambda: apply(state, *inputs)
+
+
+def torch_forward(net, *inputs):
+    net.eval()
+
+    def run():
+        with torch.no_grad():
+            return net(*inputs)
+
+    return run
+
+
+NETWORKS = {
+    # name: (hrjax constructor, torch constructor, number of image inputs, channels per input)
+    "encoder": (lambda: ResNet18Encoder(3, rngs=nnx.Rngs(0)), lambda: torch_reference.ResNet18Encoder(3), 1),
+    "depth_net": (lambda: DepthNet(rngs=nnx.Rngs(0)), lambda: torch_reference.DepthNet(), 1),
+    "pose_net": (lambda: PoseNet(rngs=nnx.Rngs(0)), lambda: torch_reference.PoseNet(), 2),
+}
+
+
+def bench_network(name: str, batch: int, height: int, width: int, args) -> list[Row]:
+    make_jax, make_torch, num_inputs = NETWORKS[name]
+    rng = np.random.default_rng(0)
+    images = [rng.uniform(0, 1, (batch, height, width, 3)).astype(np.float32) for _ in range(num_inputs)]
+    shape = f"{batch}x{height}x{width}"
+    net = make_jax()
+    jax_inputs = [jnp.asarray(x) for x in images]
+    fb = jax_forward_backward(net, *jax_inputs)
+    start = time.perf_counter()
+    jax.block_until_ready(fb())
+    compile_fb = time.perf_counter() - start
+    fwd = jax_forward(nnx.clone(net), *jax_inputs)
+    jax.block_until_ready(fwd())
+    torch_fb = torch_fwd = None
+    if torch is not None:
+        tnet = make_torch()
+        t_inputs = [torch.from_numpy(x.transpose(0, 3, 1, 2).copy()) for x in images]
+        if args.channels_last:
+            tnet = tnet.to(memory_format=torch.channels_last)
+            t_inputs = [x.contiguous(memory_format=torch.channels_last) for x in t_inputs]
+        tnet.train()
+        torch_fb = torch_reference.forward_backward(tnet, *t_inputs)
+        torch_fwd = torch_forward(make_torch(), *t_inputs)
+    load = load_average()
+    j_fb, t_fb = time_interleaved([fb, torch_fb], repeats=args.repeats, min_time_s=args.min_time)
+    j_fwd, t_fwd = time_interleaved([fwd, torch_fwd], repeats=args.repeats, min_time_s=args.min_time / 2)
+    params = count_params(net)
+    note = f"load {load}, compile {compile_fb:.1f} s, {params / 1e6:.2f} M params"
+    return [
+        Row(f"networks/{name}/fwd+bwd", shape, j_fb, t_fb, reference="torch eager" if torch else ""),
+        Row(f"networks/{name}/fwd", shape, j_fwd, t_fwd, reference="torch eager" if torch else ""),
+    ], note
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shapes", nargs="+", default=["128x416", "256x832"], help="HxW")
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--networks", nargs="+", default=list(NETWORKS), choices=list(NETWORKS))
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--min-time", type=float, default=5.0, help="seconds of timed rounds per entry")
+    parser.add_argument("--quick", action="store_true", help="128x416 only, few repeats")
+    parser.add_argument("--channels-last", action="store_true", help="torch in channels_last memory format")
+    parser.add_argument("--torch-threads", type=int, default=0,
+                        help="torch.set_num_threads (0: torch's default); for a 1-core comparison that a "
+                        "loaded machine disturbs less, run under `taskset -c 0` with --torch-threads 1")
+    parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
+    args = parser.parse_args(argv)
+    if torch is not None and args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    if args.quick:
+        args.shapes, args.repeats, args.min_time = ["128x416"], 4, 0.0
+    print(machine_summary(), f"| torch {torch.__version__ if torch else 'not installed'}"
+          f" ({torch.get_num_threads() if torch else 0} threads)")
+    rows, notes = [], []
+    for shape in args.shapes:
+        height, width = (int(v) for v in shape.split("x"))
+        for name in args.networks:
+            new_rows, note = bench_network(name, args.batch, height, width, args)
+            rows += new_rows
+            notes.append(f"{name} {shape}: {note}")
+            print(format_table(new_rows), flush=True)
+    print()
+    print(format_table(rows))
+    print("\n".join(notes))
+    if args.json:
+        write_json(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,238 @@
+"""Benchmark the hrjax train step against a PyTorch eager step of the same networks and loss.
+
+hrjax: ``hrjax.train.step.make_train_step`` with the paper's config (DepthNet ResNet18 + M
+PoseNets, Adam), wrapped by ``make_global_step`` on a one-device mesh with the state donated,
+as the train loop runs it. Reference: ``torch_reference.TrainStep`` (same architecture, both
+directions, M levels, 4 scales, L1 + SSIM through the inverse warp, geometric consistency,
+smoothness, Adam), when torch is installed. The +aug rows add the 6-DoF pose augmentation
+(forward warp, hole filling, supervised pose loss), which has no torch counterpart: their
+reference column is empty.
+
+Timing: hrjax and torch steps interleaved (one of each per round), medians after warm-up, the
+first hrjax call (compile + run) reported separately. Peak memory (``--memory``): max RSS of a
+fresh subprocess per configuration and framework (3 steps). Batch 4, random images.
+
+    python benchmarks/bench_train_step.py [--quick] [--memory] [--scaling] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from bench_networks import load_average, time_interleaved  # noqa: E402
+from common import Row, format_table, machine_summary, write_json  # noqa: E402
+
+from hrjax.config import load_config  # noqa: E402
+
+try:  # torch is optional
+    import torch
+
+    import torch_reference
+except ImportError:  # pragma: no cover - depends on the machine
+    torch = None
+    torch_reference = None
+
+BATCH = 4
+CONFIG = "paper_table3b_augmentation"  # the paper's networks; M and augmentation set per row
+
+
+def make_batch(batch: int, height: int, width: int, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    K = np.array([[0.58 * width, 0, 0.5 * width], [0, 1.92 * height, 0.5 * height], [0, 0, 1]], np.float32)
+    return {
+        "target": rng.uniform(0, 1, (batch, height, width, 3)).astype(np.float32),
+        "reference": rng.uniform(0, 1, (batch, height, width, 3)).astype(np.float32),
+        "K": np.broadcast_to(K, (batch, 3, 3)).copy(),
+    }
+
+
+def make_config(num_pose_nets: int, augment: bool, height: int, width: int):
+    overrides = [
+        f"model.num_pose_nets={num_pose_nets}",
+        f"augment.enabled={str(augment).lower()}",
+        f"data.height={height}",
+        f"data.width={width}",
+        f"train.batch_size={BATCH}",
+    ]
+    return load_config(CONFIG, overrides)
+
+
+class HrjaxStep:
+    """The production step on one device, state donated; ``__call__`` runs one step."""
+
+    def __init__(self, num_pose_nets: int, augment: bool, height: int, width: int, *, donate: bool = True):
+        from hrjax.train.state import DATA_AXIS, create_train_state
+        from hrjax.train.step import make_global_step, make_train_step
+
+        config = make_config(num_pose_nets, augment, height, width)
+        graphdef, self.state = create_train_state(config)
+        mesh = jax.make_mesh((1,), (DATA_AXIS,), devices=jax.devices()[:1])
+        self.step = make_global_step(make_train_step(config, graphdef), mesh, donate=donate)
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        placement = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+        self.batch = jax.device_put(make_batch(BATCH, height, width), placement)
+        self.num_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(self.state.params))
+
+    def __call__(self):
+        self.state, metrics = self.step(self.state, self.batch)
+        return metrics["loss"]
+
+
+class TorchStep:
+    def __init__(self, num_pose_nets: int, height: int, width: int):
+        self.step = torch_reference.TrainStep(num_pose_nets)
+        batch = make_batch(BATCH, height, width)
+        self.inputs = (
+            torch.from_numpy(batch["target"].transpose(0, 3, 1, 2).copy()),
+            torch.from_numpy(batch["reference"].transpose(0, 3, 1, 2).copy()),
+            torch.from_numpy(batch["K"]),
+        )
+        self.num_params = self.step.num_params
+
+    def __call__(self):
+        return self.step(*self.inputs)
+
+
+def row_name(num_pose_nets: int, augment: bool) -> str:
+    return f"train_step/M{num_pose_nets}" + ("+aug" if augment else "")
+
+
+def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats: int, min_time: float):
+    """(Row, note): interleaved medians of the hrjax and torch steps."""
+    hr = HrjaxStep(num_pose_nets, augment, height, width)
+    start = time.perf_counter()
+    jax.block_until_ready(hr())
+    first_s = time.perf_counter() - start
+    ref = TorchStep(num_pose_nets, height, width) if (torch is not None and not augment) else None
+    load_before = load_average()
+    cpu_before = os.times()
+    wall_before = time.perf_counter()
+    hr_ms, ref_ms = time_interleaved([hr, ref], warmup=1, repeats=repeats, min_time_s=min_time)
+    cpu = os.times()
+    busy = (cpu.user - cpu_before.user + cpu.system - cpu_before.system) / (time.perf_counter() - wall_before)
+    note = (
+        f"{row_name(num_pose_nets, augment)} {height}x{width}: first call {first_s:.1f} s, "
+        f"{hr.num_params / 1e6:.2f} M params (torch {ref.num_params / 1e6:.2f} M)" if ref else
+        f"{row_name(num_pose_nets, augment)} {height}x{width}: first call {first_s:.1f} s, {hr.num_params / 1e6:.2f} M params"
+    )
+    note += f", load {load_before}, process cores busy {busy:.2f} (both frameworks together)"
+    row = Row(row_name(num_pose_nets, augment), f"{BATCH}x{height}x{width}", hr_ms, ref_ms,
+              reference="torch eager" if ref else "")
+    return row, note
+
+
+def peak_rss(framework: str, num_pose_nets: int, augment: bool, height: int, width: int) -> dict:
+    """Max RSS (GiB) of a fresh process that builds the step and runs 3 steps (``maxrss_gib``);
+    for JAX also the max RSS right after compiling and XLA's temp/argument buffer sizes."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--_rss-worker", framework, str(num_pose_nets),
+           str(int(augment)), str(height), str(width)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _rss_worker(framework: str, num_pose_nets: str, augment: str, height: str, width: str) -> int:
+    m, aug, h, w = int(num_pose_nets), bool(int(augment)), int(height), int(width)
+    out = {}
+    if framework == "jax":
+        step = HrjaxStep(m, aug, h, w)
+        # Compile first, so that the compiler's own peak and the step's are told apart.
+        compiled = step.step.lower(step.state, step.batch).compile()
+        out["maxrss_after_compile_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+        analysis = compiled.memory_analysis()
+        if analysis is not None:
+            out["xla_temp_gib"] = analysis.temp_size_in_bytes / 2**30
+            out["xla_argument_gib"] = analysis.argument_size_in_bytes / 2**30
+        step.step = compiled
+    else:
+        step = TorchStep(m, h, w)
+    for _ in range(3):
+        jax.block_until_ready(step())
+    out["maxrss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(json.dumps(out))
+    return 0
+
+
+def main(argv=None) -> int:
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--_rss-worker":
+        return _rss_worker(*sys.argv[2:7])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shapes", nargs="+", default=["128x416"], help="HxW (add 256x832 for the paper size)")
+    parser.add_argument("--rows", nargs="+", default=["M1", "M2", "M2+aug"], help="M1, M2, M2+aug, ...")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--min-time", type=float, default=0.0, help="seconds of timed rounds per row")
+    parser.add_argument("--quick", action="store_true", help="128x416, M1 only, 3 rounds")
+    parser.add_argument("--memory", action="store_true", help="peak RSS per configuration (subprocesses)")
+    parser.add_argument("--scaling", action="store_true", help="M1 at 128x416/192x640/256x832, M=1..4 at 128x416")
+    parser.add_argument("--torch-threads", type=int, default=0,
+                        help="torch.set_num_threads (0: torch's default); for a 1-core comparison that a "
+                        "loaded machine disturbs less, run under `taskset -c 0` with --torch-threads 1")
+    parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
+    args = parser.parse_args(argv)
+    if torch is not None and args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    if args.quick:
+        args.shapes, args.rows, args.repeats = ["128x416"], ["M1"], 3
+    print(machine_summary(), f"| torch {torch.__version__ if torch else 'not installed'}"
+          f" ({torch.get_num_threads() if torch else 0} threads) | XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    configs = []
+    for shape in args.shapes:
+        h, w = (int(v) for v in shape.split("x"))
+        for spec in args.rows:
+            m, _, aug = spec.partition("+")
+            configs.append((int(m.lstrip("M")), aug == "aug", h, w))
+    rows, notes = [], []
+    for m, aug, h, w in configs:
+        row, note = measure(m, aug, h, w, args.repeats, args.min_time)
+        rows.append(row)
+        notes.append(note)
+        print(format_table([row]), "\n" + note, flush=True)
+    if args.memory:
+        print("\npeak RSS (GiB, fresh process, 3 steps):")
+        for m, aug, h, w in configs:
+            jax_rss = peak_rss("jax", m, aug, h, w)
+            jax_gib = jax_rss["maxrss_gib"]
+            torch_gib = peak_rss("torch", m, aug, h, w)["maxrss_gib"] if torch is not None and not aug else math.nan
+            print(f"  {row_name(m, aug)} {h}x{w}: hrjax {jax_gib:.2f} (after compile "
+                  f"{jax_rss['maxrss_after_compile_gib']:.2f}, XLA temp {jax_rss.get('xla_temp_gib', math.nan):.2f}, "
+                  f"args {jax_rss.get('xla_argument_gib', math.nan):.2f})  torch {torch_gib:.2f}  "
+                  f"ratio {jax_gib / torch_gib:.2f}", flush=True)
+            rows.append(Row(f"memory/{row_name(m, aug)}", f"{BATCH}x{h}x{w}", jax_gib, torch_gib,
+                            reference="peak RSS GiB (not ms)"))
+    if args.scaling:
+        print("\nscaling (ms per step, hrjax and torch interleaved):")
+        scale_rows = []
+        for m, h, w in [(1, 128, 416), (1, 192, 640), (1, 256, 832), (2, 128, 416), (3, 128, 416), (4, 128, 416)]:
+            row, note = measure(m, False, h, w, max(3, args.repeats // 2), 0.0)
+            row.name = f"scaling/{row.name}"
+            scale_rows.append((m, h * w, row))
+            print("  " + note, flush=True)
+        base_pixels = scale_rows[0][1]
+        base = scale_rows[0][2]
+        print(f"{'M':>2} {'pixels':>8} {'x pixels':>8} {'hrjax ms':>9} {'x':>5} {'torch ms':>9} {'x':>5}")
+        for m, pixels, row in scale_rows:
+            print(f"{m:2d} {pixels:8d} {pixels / base_pixels:8.2f} {row.hrjax_ms:9.0f} "
+                  f"{row.hrjax_ms / base.hrjax_ms:5.2f} {row.reference_ms:9.0f} {row.reference_ms / base.reference_ms:5.2f}")
+        rows += [r for _, _, r in scale_rows]
+    print()
+    print(format_table(rows))
+    print("\n".join(notes))
+    if args.json:
+        write_json(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
