@@ -1,0 +1,192 @@
+"""Hole masks of a forward-warped view and the two fillers (DESIGN 2.3, step 3).
+
+Mask algebra (paper Sec. III-C): H' = hit mask of the splat, H2 = dilate(H') with a square
+kernel, H3 = H2 - H'. Only H3 pixels are filled; hit pixels keep their splatted colour exactly;
+pixels with H2 = 0 (the interior of large holes) are 0.
+
+Fillers:
+  * ``telea``: OpenCV's Telea inpainting on the host (``cv2.inpaint``, uint8, radius 3), through
+    ``jax.pure_callback`` so it runs inside jit, vmap and shard_map.
+  * ``diffuse``: pure JAX masked averaging restricted to H3, so the step stays on the accelerator.
+
+Where the fill takes its colours from. The official code inpaints with the large holes present:
+``cv2.inpaint(image, H3)`` on the splat, whose large holes are 0. Telea treats every pixel
+outside its mask as known, so those zeros are sources too and darken the H3 pixels beside them
+(a test measures it). Here Telea's mask is
+every hole pixel near H3 (H3 plus the hole pixels within 2 * radius of it), so its sources are
+hit pixels only; the values it computes outside H3 are discarded. The diffuse filler likewise
+averages over hit and already-filled H3 pixels only.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+FILLERS = ("telea", "diffuse")
+
+
+def _window_reduce(x: jax.Array, size: int, op, pad_value) -> jax.Array:
+    """``op`` over the ``size`` x ``size`` window around each pixel of the first two axes.
+
+    Separable shifted slices of a padded array: on CPU about 10x faster than reduce_window.
+    """
+    r = size // 2
+    H, W = x.shape[:2]
+    padded = jnp.pad(x, [(r, r), (r, r)] + [(0, 0)] * (x.ndim - 2), constant_values=pad_value)
+    rows = functools.reduce(op, [padded[i : i + H] for i in range(size)])
+    return functools.reduce(op, [rows[:, j : j + W] for j in range(size)])
+
+
+def dilate(mask: ArrayLike, size: int) -> jax.Array:
+    """(H, W) 0/1 mask -> max over the ``size`` x ``size`` square around each pixel (odd size).
+
+    Outside the image counts as 0, like ``cv2.dilate`` with its default border.
+    """
+    mask = jnp.asarray(mask)
+    if not jnp.issubdtype(mask.dtype, jnp.floating):
+        mask = mask.astype(jnp.float32)
+    return _window_reduce(mask, size, jnp.maximum, 0.0)
+
+
+def hole_masks(hit: ArrayLike, dilation: int = 3) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(H, W) hit mask H' -> (H', H2, H3) as float 0/1 masks; H3 = H2 - H' are the pixels to fill."""
+    hit = jnp.asarray(hit)
+    if not jnp.issubdtype(hit.dtype, jnp.floating):
+        hit = hit.astype(jnp.float32)
+    dilated = dilate(hit, dilation)
+    return hit, dilated, dilated - hit
+
+
+def compose_fill(image: ArrayLike, hit: ArrayLike, fill: ArrayLike, filled: ArrayLike) -> jax.Array:
+    """Hit pixels from ``image``, H3 pixels from ``filled``, 0 elsewhere; (H, W, C)."""
+    image = jnp.asarray(image)
+    hit = jnp.asarray(hit)[..., None] > 0
+    fill = jnp.asarray(fill)[..., None] > 0
+    return jnp.where(hit, image, jnp.where(fill, jnp.asarray(filled, image.dtype), 0.0))
+
+
+def _box_sum3(x: jax.Array) -> jax.Array:
+    """3x3 sum over the first two (spatial) axes, zero outside the image."""
+    return _window_reduce(x, 3, jnp.add, 0.0)
+
+
+def diffuse_fill(image: ArrayLike, hit: ArrayLike, fill: ArrayLike, iterations: int = 1) -> jax.Array:
+    """Fill the H3 pixels of (H, W, C) ``image`` by iterated 3x3 means over known pixels.
+
+    Known pixels start as the hits. Each iteration every H3 pixel with a known neighbour takes
+    the mean of the known pixels of its 3x3 window and becomes known: the first iterations peel
+    the holes from their rim inwards, later ones smooth the fill (Jacobi steps towards the
+    harmonic interpolant of the hit colours). Pixels outside H' and H3 never act as sources, so the
+    zeros of large holes do not bleed in. Every H3 pixel lies within dilation // 2 pixels of a
+    hit along H2, so ``iterations >= dilation // 2`` reaches all of them. More iterations cost
+    one 3x3 pass each and did not lower the error on the synthetic street (tests), hence the
+    default of ``augment_view``: exactly dilation // 2.
+
+    Returns the (H, W, C) image: hits unchanged, H3 filled, 0 elsewhere.
+    """
+    image = jnp.asarray(image)
+    hit = jnp.asarray(hit, image.dtype)
+    fill = jnp.asarray(fill, image.dtype)
+
+    def step(_, carry):
+        value, known = carry
+        numerator = _box_sum3(value * known[..., None])
+        count = _box_sum3(known)
+        update = (fill > 0) & (count > 0)
+        mean = numerator / jnp.maximum(count, 1.0)[..., None]
+        value = jnp.where(update[..., None], mean, value)
+        return value, jnp.where(update, 1.0, known).astype(image.dtype)
+
+    value, _ = jax.lax.fori_loop(0, iterations, step, (image * hit[..., None], hit))
+    return compose_fill(image, hit, fill, value)
+
+
+def telea_mask(hit: np.ndarray, fill: np.ndarray, radius: int) -> np.ndarray:
+    """uint8 mask handed to ``cv2.inpaint``: the hole pixels within 2 * radius of an H3 pixel.
+
+    Masking these (not only H3) keeps the zeros of large holes out of Telea's sources; hole
+    pixels farther away can influence no H3 pixel and stay outside the mask, which saves work.
+    """
+    holes = (hit <= 0).astype(np.uint8)
+    reach = 2 * (2 * radius) + 1
+    near = cv2.dilate((fill > 0).astype(np.uint8), np.ones((reach, reach), np.uint8))
+    return holes & near
+
+
+def telea_inpaint_host(
+    image: np.ndarray, hit: np.ndarray, fill: np.ndarray, radius: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy/OpenCV: Telea-inpaint (..., H, W, C) float images in [0, 1]; any leading dimensions.
+
+    Returns the inpainted colours (..., H, W, C) float32 (uint8 / 255; only the H3 pixels are
+    meant to be used) and the host wall time of each example in milliseconds (...,) float32.
+    """
+    image = np.asarray(image, np.float32)
+    hit = np.asarray(hit)
+    fill = np.asarray(fill)
+    lead = image.shape[:-3]
+    H, W, C = image.shape[-3:]
+    images = image.reshape((-1, H, W, C))
+    hits = hit.reshape((-1, H, W))
+    fills = fill.reshape((-1, H, W))
+    out = np.empty_like(images)
+    times_ms = np.empty((images.shape[0],), np.float32)
+    for i in range(images.shape[0]):
+        start = time.perf_counter()
+        quantised = np.round(np.clip(images[i], 0.0, 1.0) * 255.0).astype(np.uint8)
+        if fills[i].any():
+            mask = telea_mask(hits[i], fills[i], radius)
+            if C in (1, 3):
+                painted = cv2.inpaint(quantised, mask, radius, cv2.INPAINT_TELEA).reshape(H, W, C)
+            else:  # cv2 takes 1- or 3-channel uint8: paint channel by channel
+                painted = np.stack(
+                    [cv2.inpaint(np.ascontiguousarray(quantised[..., c]), mask, radius, cv2.INPAINT_TELEA)
+                     for c in range(C)],
+                    axis=-1,
+                )
+        else:
+            painted = quantised
+        out[i] = painted.astype(np.float32) / 255.0
+        times_ms[i] = (time.perf_counter() - start) * 1e3
+    return out.reshape(lead + (H, W, C)), times_ms.reshape(lead)
+
+
+def telea_fill_timed(
+    image: ArrayLike, hit: ArrayLike, fill: ArrayLike, radius: int = 3
+) -> tuple[jax.Array, jax.Array]:
+    """Telea fill of one (H, W, C) image inside JAX; also returns the host time in ms (scalar).
+
+    A ``jax.pure_callback`` with ``vmap_method="broadcast_all"``: under vmap the host gets the
+    whole batch in one call, and under shard_map each shard calls it on its own examples. The
+    inputs are stop_gradient'ed (the fill carries no gradient); hit pixels keep their float
+    colours exactly, only H3 pixels take the uint8 Telea values.
+    """
+    image = jax.lax.stop_gradient(jnp.asarray(image))
+    hit = jax.lax.stop_gradient(jnp.asarray(hit, image.dtype))
+    fill = jax.lax.stop_gradient(jnp.asarray(fill, image.dtype))
+    shapes = (
+        jax.ShapeDtypeStruct(image.shape, jnp.float32),
+        jax.ShapeDtypeStruct((), jnp.float32),
+    )
+    painted, elapsed_ms = jax.pure_callback(
+        functools.partial(telea_inpaint_host, radius=radius),
+        shapes,
+        image,
+        hit,
+        fill,
+        vmap_method="broadcast_all",
+    )
+    filled = compose_fill(image, hit, fill, painted.astype(image.dtype))
+    return filled, jax.lax.stop_gradient(elapsed_ms)
+
+
+def telea_fill(image: ArrayLike, hit: ArrayLike, fill: ArrayLike, radius: int = 3) -> jax.Array:
+    """(H, W, C) image with its H3 pixels Telea-inpainted (see ``telea_fill_timed``)."""
+    return telea_fill_timed(image, hit, fill, radius)[0]

@@ -1,0 +1,136 @@
+"""The supervised pose loss on augmented views (DESIGN 2.3, steps 4-5)."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from hrjax.augment.sampling import sample_pose
+from hrjax.augment.view import augment_view_timed
+from hrjax.config import AugmentConfig
+from hrjax.geometry import matrix_to_quaternion
+from hrjax.refinement import PoseNetFn, refine_poses
+
+
+def safe_norm(x: ArrayLike) -> jax.Array:
+    """Euclidean norm over the last axis; 0 with gradient 0 at x = 0 (no NaN for a perfect pose)."""
+    x = jnp.asarray(x)
+    squared = jnp.sum(x * x, axis=-1)
+    positive = squared > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
+
+
+def pose_distances(T: ArrayLike, T_true: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """(..., 4, 4) poses -> (||t - t_true||, ||q - q_true||), each (...,); quaternions with w >= 0."""
+    T = jnp.asarray(T)
+    T_true = jnp.asarray(T_true, T.dtype)
+    translation = safe_norm(T[..., :3, 3] - T_true[..., :3, 3])
+    rotation = safe_norm(matrix_to_quaternion(T) - matrix_to_quaternion(T_true))
+    return translation, rotation
+
+
+def supervised_pose_loss(
+    poses: Sequence[ArrayLike], T_aug: ArrayLike, w_t: ArrayLike, w_q: ArrayLike
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """``sum_m mean_b ||t_m - t_aug|| e^-w_t + w_t + mean_b ||q_m - q_aug|| e^-w_q + w_q``.
+
+    Args:
+      poses: M (B, 4, 4) outputs T_1..T_M of the chain, in its T_ref_from_tgt convention.
+      T_aug: (B, 4, 4) the known poses, in the same convention.
+      w_t, w_q: learnable scalars (homoscedastic weights).
+
+    Returns the loss and its terms: "aug/m{m}/trans", "aug/m{m}/rot" (batch means of the
+    distances, m from 1), "aug/total" (the loss), "aug/w_t", "aug/w_q".
+    """
+    T_aug = jax.lax.stop_gradient(jnp.asarray(T_aug))
+    w_t = jnp.asarray(w_t)
+    w_q = jnp.asarray(w_q)
+    total = jnp.zeros((), jnp.result_type(T_aug.dtype, w_t.dtype))
+    terms = {}
+    for level, T_m in enumerate(poses, start=1):
+        translation, rotation = pose_distances(T_m, T_aug)
+        translation, rotation = jnp.mean(translation), jnp.mean(rotation)
+        total = total + translation * jnp.exp(-w_t) + w_t + rotation * jnp.exp(-w_q) + w_q
+        terms[f"aug/m{level}/trans"] = translation
+        terms[f"aug/m{level}/rot"] = rotation
+    terms["aug/total"] = total
+    terms["aug/w_t"] = w_t
+    terms["aug/w_q"] = w_q
+    return total, terms
+
+
+def sample_poses(key: jax.Array, batch_size: int, config: AugmentConfig, dtype=jnp.float32) -> jax.Array:
+    """(B, 4, 4) T_aug, one per example from ``jax.random.split(key, batch_size)``."""
+    keys = jax.random.split(key, batch_size)
+    return jax.vmap(sample_pose, in_axes=(0, None, None))(keys, config, dtype)
+
+
+def augmented_views(
+    image: ArrayLike, depth: ArrayLike, T_aug: ArrayLike, K: ArrayLike, config: AugmentConfig
+) -> tuple[tuple[jax.Array, ...], jax.Array]:
+    """Batched ``augment_view`` with the config's filler: ((image, depth, H', H2, H3), host ms (B,))."""
+    fn = functools.partial(
+        augment_view_timed,
+        dilation=config.dilation,
+        radius=config.inpaint_radius,
+        filler=config.filler,
+    )
+    return jax.vmap(fn)(image, jax.lax.stop_gradient(depth), T_aug, K)
+
+
+def augmentation_loss(
+    pose_nets: Sequence[PoseNetFn],
+    w_t: ArrayLike,
+    w_q: ArrayLike,
+    image: ArrayLike,
+    depth: ArrayLike,
+    K: ArrayLike,
+    key: jax.Array,
+    augment_config: AugmentConfig,
+    *,
+    order: str = "consistent",
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L_aug of one batch of frames X^t.
+
+    Samples T_aug per example, renders X^t_aug = augment_view(X^t, D^t, T_aug) and runs the
+    PoseNet chain on (target = X^t, reference = X^t_aug) with D^t for its intermediate warps.
+    Its poses are T_ref_from_tgt = T_aug_from_t: exactly T_aug (T_new_from_old), the label.
+    Only the images enter the networks; T_aug only enters the loss.
+
+    Args:
+      pose_nets: M callables ``(target, reference) -> (B, 6)``.
+      w_t, w_q: learnable scalars.
+      image: (B, H, W, 3) X^t; depth: (B, H, W) its predicted depth (stop_gradient'ed here);
+      K: (B, 3, 3); key: PRNG key of this batch's poses.
+
+    Returns the loss (without alpha_4) and named terms: those of ``supervised_pose_loss`` plus
+    "aug/hit_fraction" and "aug/fill_fraction" (mean of H' and H3) and, for the Telea filler,
+    "aug/telea_ms": host wall time of the batch's inpainting (summed over the examples of this
+    shard), a metric with no gradient.
+    """
+    image = jnp.asarray(image)
+    depth = jax.lax.stop_gradient(jnp.asarray(depth, image.dtype))
+    K = jnp.asarray(K, image.dtype)
+    T_aug = sample_poses(key, image.shape[0], augment_config, image.dtype)
+    (aug_image, _, hit, _, fill), elapsed_ms = augmented_views(image, depth, T_aug, K, augment_config)
+    aug_image = jax.lax.stop_gradient(aug_image)
+    poses = refine_poses(pose_nets, image, aug_image, depth, K, order=order)
+    loss, terms = supervised_pose_loss(poses, T_aug, w_t, w_q)
+    terms["aug/hit_fraction"] = jnp.mean(hit)
+    terms["aug/fill_fraction"] = jnp.mean(fill)
+    if augment_config.filler == "telea":
+        terms["aug/telea_ms"] = jax.lax.stop_gradient(jnp.sum(elapsed_ms))
+    return loss, terms
+
+
+def augmentation_gate(key: jax.Array, step: ArrayLike, augment_config: AugmentConfig) -> jax.Array:
+    """Boolean scalar: is L_aug on for this batch? ``enabled``, ``step >= start_step`` and a coin
+    with ``probability``. Use the same key on every device so the whole global batch agrees."""
+    if not augment_config.enabled:
+        return jnp.zeros((), bool)
+    coin = jax.random.uniform(key, ()) < augment_config.probability
+    return (jnp.asarray(step) >= augment_config.start_step) & coin

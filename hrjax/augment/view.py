@@ -1,0 +1,79 @@
+"""The augmented view X^t_aug: forward warp through T_aug, then the hole filling (DESIGN 2.3)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from hrjax.augment.holes import FILLERS, diffuse_fill, hole_masks, telea_fill_timed
+from hrjax.geometry import forward_warp
+
+
+def augment_view_timed(
+    image: ArrayLike,
+    depth: ArrayLike,
+    T_aug: ArrayLike,
+    K: ArrayLike,
+    *,
+    dilation: int = 3,
+    radius: int = 3,
+    filler: str = "telea",
+    diffuse_iterations: int | None = None,
+) -> tuple[tuple[jax.Array, ...], jax.Array]:
+    """``augment_view`` plus the host milliseconds Telea took (0 for the diffuse filler)."""
+    if filler not in FILLERS:
+        raise ValueError(f"filler {filler!r} is not one of {FILLERS}")
+    image = jnp.asarray(image)
+    depth = jax.lax.stop_gradient(jnp.asarray(depth, image.dtype))
+    splat, splat_depth, hit = forward_warp(image, depth, T_aug, K)
+    hit, dilated, fill = hole_masks(hit, dilation)
+    if filler == "telea":
+        augmented, elapsed_ms = telea_fill_timed(splat, hit, fill, radius)
+    else:
+        iterations = max(1, dilation // 2) if diffuse_iterations is None else diffuse_iterations
+        augmented = diffuse_fill(splat, hit, fill, iterations)
+        elapsed_ms = jnp.zeros((), jnp.float32)
+    return (augmented, splat_depth, hit, dilated, fill), elapsed_ms
+
+
+def augment_view(
+    image: ArrayLike,
+    depth: ArrayLike,
+    T_aug: ArrayLike,
+    K: ArrayLike,
+    *,
+    dilation: int = 3,
+    radius: int = 3,
+    filler: str = "telea",
+    diffuse_iterations: int | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The view of one example from the camera moved by ``T_aug`` (T_new_from_old).
+
+    Args:
+      image: (H, W, C) frame X^t, floats in [0, 1].
+      depth: (H, W) its (predicted) depth; stop_gradient'ed here.
+      T_aug: (4, 4) maps X^t's camera points to the new camera's.
+      K: (3, 3) intrinsics of both views.
+      dilation: side of the square kernel of dilate(H'); odd.
+      radius: Telea's inpainting radius.
+      filler: "telea" (OpenCV on the host, via pure_callback) or "diffuse" (pure JAX).
+      diffuse_iterations: passes of the diffuse filler; default dilation // 2, the fewest that
+        reach every H3 pixel.
+
+    Returns:
+      image: (H, W, C) X^t_aug: splatted colours on hits, filled H3 pixels, 0 elsewhere.
+      depth: (H, W) z of the splatted points in the new camera, 0 where nothing landed.
+      hit, dilated, fill: (H, W) 0/1 masks H', H2 = dilate(H'), H3 = H2 - H'.
+    """
+    views, _ = augment_view_timed(
+        image,
+        depth,
+        T_aug,
+        K,
+        dilation=dilation,
+        radius=radius,
+        filler=filler,
+        diffuse_iterations=diffuse_iterations,
+    )
+    return views
