@@ -269,7 +269,12 @@ def load_config(name_or_path: str, overrides: Iterable[str] = ()) -> Config:
         raise HrjaxError(f"config file {path}: {type(err).__name__}: {err}") from err
     if not hasattr(module, "get_config"):
         raise HrjaxError(f"config file {path} defines no get_config()")
-    config = module.get_config()
+    try:
+        config = module.get_config()
+    except HrjaxError:
+        raise
+    except Exception as err:  # a user's get_config(): report where it broke
+        raise HrjaxError(f"config file {path}: get_config() raised {type(err).__name__}: {err}") from err
     if not isinstance(config, Config):
         raise HrjaxError(f"config file {path}: get_config() returned {type(config).__name__}, not Config")
     return apply_overrides(validate(config), overrides)

@@ -1,0 +1,239 @@
+"""Orbax checkpoints of the train state in a work directory (all checkpoint code lives here).
+
+Layout of a work directory:
+```
+DIR/config.json              the config of the latest run (hrjax.config.dumps)
+DIR/checkpoints/<step>/state the TrainState as a flat dict {"params.depth_net...": array}
+DIR/checkpoints/<step>/meta  JSON: step, data_position, config, structure {key: [shape, dtype]}
+```
+The flat, dotted keys make a checkpoint readable without hrjax and let a restore compare the
+stored structure with the config's before touching any array, so a checkpoint of another model
+is a one-line HrjaxError (naming the work directory and what differs), not an Orbax traceback.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from hrjax.config import Config, dumps, to_dict
+from hrjax.errors import HrjaxError
+
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+CHECKPOINT_DIR = "checkpoints"
+
+
+def _key_name(entry) -> str:
+    for attr in ("key", "name", "idx"):
+        if hasattr(entry, attr):
+            return str(getattr(entry, attr))
+    return str(entry)
+
+
+def flatten_state(tree) -> dict[str, Any]:
+    """{dotted path: leaf} of any pytree (a TrainState gives "params.depth_net....value" keys)."""
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    flat = {".".join(_key_name(e) for e in path): leaf for path, leaf in leaves}
+    if len(flat) != len(leaves):
+        raise HrjaxError("checkpoint: two leaves of the train state have the same path name")
+    return flat
+
+
+def unflatten_state(template, flat: Mapping[str, Any]):
+    """The inverse of ``flatten_state`` with the structure of ``template``."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    names = [".".join(_key_name(e) for e in path) for path, _ in leaves]
+    return jax.tree_util.tree_unflatten(treedef, [flat[name] for name in names])
+
+
+def structure(tree) -> dict[str, list]:
+    """{dotted path: [shape, dtype name]}: what must agree between a checkpoint and a config."""
+    return {
+        name: [list(np.shape(leaf)), np.dtype(leaf.dtype).name] for name, leaf in flatten_state(tree).items()
+    }
+
+
+def write_config(workdir: str | Path, config: Config) -> Path:
+    """Writes DIR/config.json (the run's full config) and returns its path."""
+    path = Path(workdir) / CONFIG_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if jax.process_index() == 0:
+        path.write_text(dumps(config) + "\n")
+    return path
+
+
+def _differences(saved: Mapping, current: Mapping, prefix: str) -> list[str]:
+    out = []
+    for key in sorted(set(saved) | set(current)):
+        a, b = saved.get(key, "<absent>"), current.get(key, "<absent>")
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b and not (isinstance(a, list) and isinstance(b, (list, tuple)) and list(a) == list(b)):
+            out.append(f"{prefix}{key} is {a!r} in the checkpoint, {b!r} in the config")
+    return out
+
+
+class Checkpointer:
+    """Saves and restores TrainStates under DIR/checkpoints, keeping the newest ``keep``.
+
+    Saves are asynchronous (Orbax copies the arrays to the host, then writes on a thread);
+    ``close()`` waits for the last one.
+    """
+
+    def __init__(self, workdir: str | Path, *, keep: int | None = None, async_save: bool = True,
+                 read_only: bool = False):
+        self.workdir = Path(workdir).absolute()
+        self.directory = self.workdir / CHECKPOINT_DIR
+        if read_only and not self.directory.is_dir():
+            raise HrjaxError(f"work directory {self.workdir}: no checkpoints (no {self.directory})")
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=not read_only, read_only=read_only,
+            enable_async_checkpointing=async_save,
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def all_steps(self) -> list[int]:
+        return sorted(self._manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, state, *, data_position: int, config: Config) -> bool:
+        """Saves ``state`` at ``int(state.step)``; returns False when that step is already saved."""
+        step = int(state.step)
+        if step in self._manager.all_steps():
+            return False
+        flat = flatten_state(state)
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "step": step,
+            "data_position": int(data_position),
+            "config": to_dict(config),
+            "structure": structure(state),
+        }
+        self._manager.save(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(flat), meta=ocp.args.JsonSave(meta)),
+        )
+        return True
+
+    def read_meta(self, step: int | None = None) -> dict:
+        """The JSON metadata of a checkpoint (the newest by default)."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise HrjaxError(f"work directory {self.workdir}: no checkpoint in {self.directory}")
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        except Exception as err:  # a foreign or damaged directory: say where
+            raise HrjaxError(
+                f"work directory {self.workdir}: checkpoint {step} has no readable hrjax metadata "
+                f"({type(err).__name__})"
+            ) from err
+        meta = restored["meta"]
+        if not isinstance(meta, dict) or "structure" not in meta:
+            raise HrjaxError(f"work directory {self.workdir}: checkpoint {step} is not an hrjax checkpoint")
+        return meta
+
+    def check_compatible(self, template, config: Config, meta: Mapping) -> None:
+        """Raises HrjaxError naming what differs when the checkpoint cannot fill ``template``."""
+        saved = meta["structure"]
+        wanted = structure(template)
+        if saved == wanted:
+            return
+        missing = sorted(set(wanted) - set(saved))
+        extra = sorted(set(saved) - set(wanted))
+        reshaped = sorted(k for k in set(saved) & set(wanted) if saved[k] != wanted[k])
+        what = _differences(meta.get("config", {}).get("model", {}), to_dict(config)["model"], "model.")
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} arrays missing (e.g. {missing[0]})")
+        if extra:
+            parts.append(f"{len(extra)} unexpected (e.g. {extra[0]})")
+        if reshaped:
+            k = reshaped[0]
+            parts.append(f"{len(reshaped)} of another shape (e.g. {k}: {saved[k]} vs {wanted[k]})")
+        raise HrjaxError(
+            f"work directory {self.workdir}: checkpoint {meta['step']} does not match the config"
+            + (f" ({'; '.join(what)})" if what else "")
+            + f": {', '.join(parts)}; use another --workdir or the checkpoint's config "
+            f"({self.workdir / CONFIG_FILE})"
+        )
+
+    def restore(self, template, config: Config, *, step: int | None = None, sharding=None):
+        """(state, meta) of a checkpoint (the newest by default), with ``template``'s structure.
+
+        ``template`` is a state of arrays or jax.ShapeDtypeStruct (e.g. ``abstract_train_state``);
+        ``sharding`` places every restored array (default: the template's, else one device).
+        """
+        meta = self.read_meta(step)
+        self.check_compatible(template, config, meta)
+
+        def target(leaf):
+            leaf_sharding = sharding if sharding is not None else getattr(leaf, "sharding", None)
+            if leaf_sharding is None:
+                leaf_sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+            return jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype, sharding=leaf_sharding)
+
+        abstract = {name: target(leaf) for name, leaf in flatten_state(template).items()}
+        restored = self._manager.restore(
+            meta["step"],
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
+        return unflatten_state(template, restored["state"]), restored["meta"]
+
+    def wait(self) -> None:
+        self._manager.wait_until_finished()
+
+    def close(self) -> None:
+        self._manager.wait_until_finished()
+        self._manager.close()
+
+    def __enter__(self) -> "Checkpointer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def load_model(workdir: str | Path, *, step: int | None = None):
+    """(model, config, step): the HRModel of a work directory's checkpoint (the newest by
+    default), in eval mode, on one device, with the config stored in that checkpoint."""
+    import dataclasses
+
+    from hrjax.config import from_dict
+    from hrjax.train.state import abstract_train_state, build_model, merge_model
+
+    checkpointer = Checkpointer(workdir, read_only=True)
+    try:
+        meta = checkpointer.read_meta(step)
+        config = from_dict(meta["config"])
+        model_config = dataclasses.replace(config.model, pretrained_encoder="")
+        graphdef, template = abstract_train_state(
+            config, model_fn=lambda: build_model(model_config, axis_name=None)
+        )
+        state, meta = checkpointer.restore(template, config, step=meta["step"])
+    finally:
+        checkpointer.close()
+    model = merge_model(graphdef, state)
+    model.eval()
+    return model, config, int(meta["step"])
+
+
+def read_workdir_config(workdir: str | Path) -> dict | None:
+    """The parsed DIR/config.json, or None when the directory has none."""
+    path = Path(workdir) / CONFIG_FILE
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise HrjaxError(f"{path}: not valid JSON ({err})") from err

@@ -1,0 +1,151 @@
+"""Devices, the data mesh, multi-host start-up and batch placement.
+
+One process per host; every host runs the same program. ``maybe_initialize_distributed`` calls
+``jax.distributed.initialize()`` when the environment asks for it:
+- ``JAX_COORDINATOR_ADDRESS`` (host:port of process 0), with ``JAX_NUM_PROCESSES`` and
+  ``JAX_PROCESS_ID``, or
+- ``HRJAX_DISTRIBUTED=1``: let JAX detect the cluster (SLURM, Open MPI, Cloud TPU, ...).
+The mesh then spans the devices of all hosts; each host loads ``batch_size / process_count``
+examples of every global batch from its own slice of the data (``ProcessShard``) and
+``shard_batch`` assembles the global array with ``jax.make_array_from_process_local_data``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import numpy as np
+
+from hrjax.errors import HrjaxError
+from hrjax.train.state import DATA_AXIS
+
+_FORCE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def request_cpu_devices(count: int) -> None:
+    """Ask for ``count`` (fake) CPU devices; must run before JAX initialises a backend.
+
+    Harmless on GPU/TPU machines (only the CPU backend is affected). When JAX is already running
+    with fewer devices, ``make_data_mesh`` reports it.
+    """
+    if count < 1:
+        raise HrjaxError(f"--devices {count}: must be at least 1")
+    if _FORCE_FLAG in os.environ.get("XLA_FLAGS", ""):
+        return  # the user's XLA_FLAGS decide
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", int(count))
+    except RuntimeError:  # a backend is already initialised: keep what it has
+        pass
+
+
+def maybe_initialize_distributed(environ: Mapping[str, str] | None = None) -> bool:
+    """Calls ``jax.distributed.initialize`` when the environment says so; True if it did."""
+    environ = os.environ if environ is None else environ
+    address = environ.get("JAX_COORDINATOR_ADDRESS", "")
+    auto = environ.get("HRJAX_DISTRIBUTED", "").strip().lower() in ("1", "true", "yes", "on")
+    if not address and not auto:
+        return False
+    import jax
+
+    kwargs = {}
+    if address:
+        kwargs["coordinator_address"] = address
+        for name, key in (("num_processes", "JAX_NUM_PROCESSES"), ("process_id", "JAX_PROCESS_ID")):
+            if environ.get(key, ""):
+                try:
+                    kwargs[name] = int(environ[key])
+                except ValueError:
+                    raise HrjaxError(f"environment: {key}={environ[key]!r} is not an integer") from None
+    jax.distributed.initialize(**kwargs)
+    return True
+
+
+def make_data_mesh(num_devices: int | None = None):
+    """A 1-D mesh with axis "data" over the first ``num_devices`` devices (default: all of them,
+    across hosts)."""
+    import jax
+    from jax.sharding import Mesh
+
+    devices = jax.devices()
+    if num_devices is None:
+        num_devices = len(devices)
+    if num_devices < 1 or num_devices > len(devices):
+        kind = devices[0].platform
+        raise HrjaxError(
+            f"--devices {num_devices}: {len(devices)} {kind} device(s) available"
+            + (" (on CPU, start a fresh process so --devices can fake them)" if kind == "cpu" else "")
+        )
+    if jax.process_count() > 1 and num_devices != len(devices):
+        raise HrjaxError(f"--devices {num_devices}: a multi-host run uses all {len(devices)} devices")
+    return Mesh(np.array(devices[:num_devices]), (DATA_AXIS,))
+
+
+def local_batch_size(global_batch_size: int, mesh) -> int:
+    """Examples this host loads per step; the global batch must split evenly over the devices."""
+    import jax
+
+    num_devices = mesh.devices.size
+    if global_batch_size % num_devices:
+        raise HrjaxError(
+            f"train.batch_size {global_batch_size} does not split over {num_devices} devices "
+            "(use a multiple of the device count)"
+        )
+    return global_batch_size // jax.process_count()
+
+
+class ProcessShard:
+    """This host's slice of a pair source: examples ``process_index::process_count``."""
+
+    def __init__(self, source, process_index: int, process_count: int):
+        self.source = source
+        self.process_index = int(process_index)
+        self.process_count = int(process_count)
+        if len(source) < process_count:
+            raise HrjaxError(f"data: {len(source)} examples cannot feed {process_count} hosts")
+
+    def __len__(self) -> int:
+        return len(self.source) // self.process_count
+
+    def load(self, index: int, flip: bool = False):
+        return self.source.load(index * self.process_count + self.process_index, flip)
+
+
+def host_shard(source):
+    """The source itself on one host, its ``ProcessShard`` on many."""
+    import jax
+
+    if jax.process_count() == 1:
+        return source
+    return ProcessShard(source, jax.process_index(), jax.process_count())
+
+
+def shard_batch(local_batch: Mapping[str, np.ndarray], mesh) -> dict:
+    """Global arrays split over the mesh's "data" axis from this host's examples."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    sharding = NamedSharding(mesh, P(DATA_AXIS))
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local_batch.items()}
+
+
+def replicated(mesh):
+    """The sharding of a value held whole by every device of the mesh."""
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    return NamedSharding(mesh, P())
+
+
+def replicate(tree, mesh):
+    """Every leaf copied to every device of the mesh (identical values on all hosts)."""
+    import jax
+
+    sharding = replicated(mesh)
+
+    def place(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree.map(place, tree)

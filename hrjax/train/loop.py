@@ -1,0 +1,310 @@
+"""The training loop: data, mesh, step, metrics, checkpoints; resumes from a work directory.
+
+``train(config, workdir)`` trains until ``config.train.num_steps`` completed steps. A work
+directory with checkpoints resumes from the newest: parameters, BatchNorm statistics, optimiser
+state, step, PRNG key and data position are restored, so k steps + resume + k steps give the
+parameters of 2k straight steps bit for bit. A checkpoint is written every
+``train.checkpoint_every`` steps and at exit, including Ctrl-C and exceptions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hrjax.config import Config
+
+METRICS_FILE = "metrics.jsonl"
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What ``train`` leaves behind: the final state (global arrays), its step and last metrics."""
+
+    state: Any
+    graphdef: Any
+    step: int
+    final_loss: float
+    metrics: dict[str, float]
+    workdir: Path
+    resumed_from: int | None
+
+
+def synthetic_root(config: Config, workdir: str | Path) -> Path:
+    return Path(config.data.root) if config.data.root else Path(workdir) / "synthetic"
+
+
+def ensure_synthetic(config: Config, workdir: str | Path) -> Path:
+    """Renders the synthetic world the config names, unless it is already there; returns its root.
+
+    Rendering goes to a temporary folder renamed at the end, so an interrupted render is redone.
+    """
+    root = synthetic_root(config, workdir)
+    if (root / "sequences").is_dir():
+        return root
+    from hrjax.data.synthetic import write_dataset
+
+    data = config.data
+    tmp = root.with_name(f"{root.name}.partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_dataset(tmp, data.synthetic_sequences, data.synthetic_frames, data.height, data.width,
+                  data.synthetic_seed)
+    try:
+        tmp.rename(root)
+    except OSError:  # another process (host) finished first
+        if not (root / "sequences").is_dir():
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def build_source(config: Config, workdir: str | Path):
+    """The pair source of ``config.data`` (rendering the synthetic world when needed)."""
+    from hrjax.data import make_pair_source
+
+    data = config.data
+    root = ensure_synthetic(config, workdir) if data.dataset == "synthetic" else Path(data.root)
+    return make_pair_source(
+        dataset=data.dataset,
+        root=str(root),
+        split_file=data.split_file or None,
+        sequences=tuple(data.sequences) or None,
+        height=data.height,
+        width=data.width,
+        intrinsics_file=data.intrinsics_file or None,
+    )
+
+
+class MetricsLog:
+    """DIR/metrics.jsonl (one JSON object per logged step) and TensorBoard when installed.
+
+    TensorBoard summaries use ``tensorboardX`` or, failing that, ``flax.metrics.tensorboard``
+    (needs TensorFlow); without either only the JSON lines are written.
+    """
+
+    def __init__(self, workdir: Path, *, resume_step: int, enabled: bool = True):
+        self.path = workdir / METRICS_FILE
+        self.enabled = enabled
+        self._file = None
+        self._tb = None
+        if not enabled:
+            return
+        self._truncate_after(resume_step)
+        self._file = open(self.path, "a")
+        self._tb = _tensorboard_writer(workdir / "tensorboard")
+
+    def _truncate_after(self, step: int) -> None:
+        """Drops lines of steps after the checkpoint a run resumes from (they will be redone)."""
+        if not self.path.exists():
+            return
+        kept = []
+        for line in self.path.read_text().splitlines():
+            try:
+                if json.loads(line).get("step", 0) <= step:
+                    kept.append(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a crash
+        self.path.write_text("".join(f"{line}\n" for line in kept))
+
+    def write(self, record: Mapping[str, float]) -> None:
+        if not self.enabled:
+            return
+        self._file.write(json.dumps(record, allow_nan=True) + "\n")
+        self._file.flush()
+        if self._tb is not None:
+            step = int(record["step"])
+            for name, value in record.items():
+                if name != "step":
+                    self._tb.scalar(name, value, step)
+
+    def __enter__(self) -> "MetricsLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+
+
+class _ScalarWriter:
+    def __init__(self, scalar: Callable[[str, float, int], None], flush: Callable[[], None], close):
+        self.scalar, self.flush, self._close = scalar, flush, close
+
+    def close(self) -> None:
+        self.flush()
+        self._close()
+
+
+def _tensorboard_writer(logdir: Path) -> _ScalarWriter | None:
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        pass
+    else:
+        writer = SummaryWriter(str(logdir))
+        return _ScalarWriter(writer.add_scalar, writer.flush, writer.close)
+    try:
+        from flax.metrics import tensorboard
+    except ImportError:  # flax.metrics.tensorboard imports TensorFlow
+        return None
+    writer = tensorboard.SummaryWriter(str(logdir))
+    return _ScalarWriter(writer.scalar, writer.flush, writer.close)
+
+
+def _host_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
+    import jax
+
+    values = jax.device_get(dict(metrics))
+    return {name: float(np.asarray(value)) for name, value in values.items()}
+
+
+def _record(step: int, metrics: Mapping[str, float], steps_per_sec: float) -> dict[str, float]:
+    record: dict[str, Any] = {"step": step, "loss": metrics["loss"]}
+    record.update((k, v) for k, v in metrics.items() if k not in ("loss", "skipped", "nonfinite"))
+    record["steps_per_sec"] = steps_per_sec
+    record["skipped"] = int(metrics["skipped"])
+    return record
+
+
+def last_logged_loss(workdir: str | Path) -> float:
+    path = Path(workdir) / METRICS_FILE
+    if path.exists():
+        for line in reversed(path.read_text().splitlines()):
+            try:
+                return float(json.loads(line)["loss"])
+            except (json.JSONDecodeError, KeyError):
+                continue
+    return math.nan
+
+
+def train(
+    config: Config,
+    workdir: str | Path,
+    *,
+    num_devices: int | None = None,
+    loss_fn=None,
+    optimizer=None,
+    model_fn: Callable[[], Any] | None = None,
+    source=None,
+    progress: bool = True,
+    async_checkpoints: bool = True,
+) -> TrainResult:
+    """Trains ``config`` in ``workdir`` until step ``config.train.num_steps``.
+
+    Args:
+      config: the experiment; ``train.num_steps`` is the total, so a resumed run continues to it.
+      workdir: checkpoints, config.json and metrics.jsonl go here; existing checkpoints resume.
+      num_devices: size of the data mesh (default: every device).
+      loss_fn, optimizer, model_fn, source: replace the objective, Adam, the HRModel built from
+        ``config.model`` and the pair source of ``config.data`` (tests use small stand-ins).
+      progress: show a tqdm bar (loss, steps per second) on stderr.
+    """
+    import jax
+
+    from hrjax.train import checkpoint as ckpt
+    from hrjax.train import distributed as dist
+    from hrjax.train.state import abstract_train_state, create_train_state, make_optimizer
+    from hrjax.train.step import make_global_step, make_train_step
+
+    workdir = Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    mesh = dist.make_data_mesh(num_devices)
+    local_batch = dist.local_batch_size(config.train.batch_size, mesh)
+    optimizer = make_optimizer(config.optim) if optimizer is None else optimizer
+
+    with contextlib.ExitStack() as stack:
+        checkpointer = ckpt.Checkpointer(
+            workdir, keep=config.train.keep_checkpoints, async_save=async_checkpoints
+        )
+        stack.callback(checkpointer.close)
+        resumed_from = checkpointer.latest_step()
+        position = 0
+        if resumed_from is None:
+            graphdef, state = create_train_state(
+                config, optimizer, model=None if model_fn is None else model_fn()
+            )
+            # A fresh state is computed on the host and replicated over the mesh.
+            state = dist.replicate(jax.device_get(state), mesh)
+        else:
+            # Shapes only: the checkpoint provides every value (no initialisation to pay for).
+            graphdef, template = abstract_train_state(config, optimizer, model_fn=model_fn)
+            state, meta = checkpointer.restore(template, config, sharding=dist.replicated(mesh))
+            position = int(meta["data_position"])
+            if jax.process_index() == 0:
+                print(f"resuming from step {resumed_from} ({checkpointer.directory})", file=sys.stderr)
+        body = make_train_step(config, graphdef, loss_fn=loss_fn, optimizer=optimizer)
+        global_step = make_global_step(body, mesh)
+        ckpt.write_config(workdir, config)
+        source = build_source(config, workdir) if source is None else source
+        start = step = int(state.step)
+        total = int(config.train.num_steps)
+        metrics_log = stack.enter_context(
+            MetricsLog(workdir, resume_step=start, enabled=jax.process_index() == 0)
+        )
+        last: dict[str, float] = {}
+        if start < total:
+            from hrjax.data.pipeline import BatchIterator
+
+            batches = stack.enter_context(
+                BatchIterator(dist.host_shard(source), local_batch, seed=config.train.seed,
+                              position=position, num_threads=config.data.num_threads,
+                              flip=config.data.flip)
+            )
+            bar = None
+            if progress and jax.process_index() == 0:
+                from tqdm import tqdm
+
+                bar = stack.enter_context(
+                    tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
+                )
+            saved_step = start  # the start is a checkpoint, or reproducible from the seed
+            finished = False
+            try:
+                tick, tick_step = time.perf_counter(), step
+                while step < total:
+                    state, metrics = global_step(state, dist.shard_batch(next(batches), mesh))
+                    step += 1
+                    if bar is not None:
+                        bar.update(1)
+                    if step % config.train.log_every == 0 or step == total:
+                        last = _host_metrics(metrics)
+                        now = time.perf_counter()
+                        rate = (step - tick_step) / max(now - tick, 1e-9)
+                        tick, tick_step = now, step
+                        metrics_log.write(_record(step, last, rate))
+                        if bar is not None:
+                            bar.set_postfix(loss=f"{last['loss']:.4f}", skipped=int(last["skipped"]))
+                    if step % config.train.checkpoint_every == 0:
+                        checkpointer.save(state, data_position=position + step - start, config=config)
+                        saved_step = step
+                finished = True
+            finally:
+                # Nothing lost on a crash or Ctrl-C: the state of the last completed step is
+                # saved (one batch per step, so the data position follows from the step).
+                try:
+                    if saved_step != step:
+                        checkpointer.save(state, data_position=position + step - start, config=config)
+                except Exception as err:
+                    if finished:
+                        raise
+                    print(f"hrjax train: could not save a checkpoint at exit: {err}", file=sys.stderr)
+
+    final_loss = last.get("loss", math.nan) if last else last_logged_loss(workdir)
+    return TrainResult(state, graphdef, step, final_loss, last, workdir, resumed_from)

@@ -1,0 +1,136 @@
+"""The training state: a pytree of parameters, BatchNorm statistics, optimiser state and counters.
+
+The model's structure (the NNX graphdef) is static and lives outside the state, in the closure of
+the train step; the state holds only arrays, so it can be jitted, sharded and checkpointed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx, struct
+
+from hrjax.config import Config, ModelConfig, OptimConfig
+from hrjax.errors import HrjaxError
+
+# The mesh axis the train step averages over (gradients, metrics, BatchNorm statistics).
+DATA_AXIS = "data"
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a run needs to continue exactly where it stopped.
+
+    step:        () int32, number of completed train steps (applied or skipped).
+    params:      nnx.State of the model's nnx.Param variables.
+    batch_stats: nnx.State of the model's nnx.BatchStat variables (BatchNorm running statistics).
+    opt_state:   the optax state of ``params``.
+    rng:         (2,) uint32 raw key data of the run's base key; step s uses fold_in(rng, s).
+    skipped:     () int32, updates skipped because the loss or a gradient was not finite.
+    """
+
+    step: jax.Array
+    params: nnx.State
+    batch_stats: nnx.State
+    opt_state: Any
+    rng: jax.Array
+    skipped: jax.Array
+
+
+def build_model(model_config: ModelConfig, *, seed: int = 0, axis_name: str | None = DATA_AXIS):
+    """An HRModel from the config; BatchNorm statistics synchronise over ``axis_name`` when
+    ``model_config.sync_batchnorm`` (the train step always runs with that axis bound)."""
+    from hrjax.models import HRModel, load_pretrained_encoders
+
+    model = HRModel(
+        model_config.num_pose_nets,
+        width=model_config.width,
+        w_t_init=model_config.w_t_init,
+        w_q_init=model_config.w_q_init,
+        bn_axis_name=axis_name if model_config.sync_batchnorm else None,
+        rngs=nnx.Rngs(seed),
+    )
+    if model_config.pretrained_encoder:
+        load_pretrained_encoders(model, model_config.pretrained_encoder)
+    return model
+
+
+def make_schedule(optim_config: OptimConfig) -> optax.Schedule:
+    """Constant learning rate, or step decay by ``decay_factor`` every ``decay_steps`` updates."""
+    if optim_config.decay_steps > 0:
+        return optax.exponential_decay(
+            init_value=optim_config.learning_rate,
+            transition_steps=optim_config.decay_steps,
+            decay_rate=optim_config.decay_factor,
+            staircase=True,
+        )
+    return optax.constant_schedule(optim_config.learning_rate)
+
+
+def make_optimizer(optim_config: OptimConfig) -> optax.GradientTransformation:
+    """Adam (paper: lr 1e-4, betas 0.9 / 0.999) with the schedule of ``make_schedule``.
+
+    The schedule counts applied updates (optax's own counter), so skipped steps do not advance it.
+    """
+    return optax.adam(make_schedule(optim_config), b1=optim_config.b1, b2=optim_config.b2)
+
+
+def split_model(model: nnx.Module) -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
+    """(graphdef, params, batch_stats); any other variable type is an error (it would be lost)."""
+    graphdef, params, batch_stats, rest = nnx.split(model, nnx.Param, nnx.BatchStat, ...)
+    if jax.tree.leaves(rest):
+        raise HrjaxError(
+            "train state: the model holds variables that are neither nnx.Param nor nnx.BatchStat: "
+            f"{sorted(str(k) for k, _ in nnx.to_flat_state(rest))[:5]}"
+        )
+    return graphdef, params, batch_stats
+
+
+def merge_model(graphdef: nnx.GraphDef, state: TrainState) -> nnx.Module:
+    """The model with the state's parameters and statistics (a fresh copy; eval mode is up to you)."""
+    return nnx.merge(graphdef, state.params, state.batch_stats, copy=True)
+
+
+def create_train_state(
+    config: Config, optimizer: optax.GradientTransformation | None = None, *, model=None
+) -> tuple[nnx.GraphDef, TrainState]:
+    """A fresh state from ``config.train.seed`` (model init and the run's base PRNG key).
+
+    ``model`` replaces the HRModel built from ``config.model`` (tests use tiny stand-ins).
+    """
+    optimizer = make_optimizer(config.optim) if optimizer is None else optimizer
+    if model is None:
+        model = build_model(config.model, seed=config.train.seed)
+    graphdef, params, batch_stats = split_model(model)
+    rng = jax.random.key_data(jax.random.fold_in(jax.random.key(config.train.seed), 1))
+    state = TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        batch_stats=batch_stats,
+        opt_state=optimizer.init(params),
+        rng=rng,
+        skipped=jnp.zeros((), jnp.int32),
+    )
+    return graphdef, state
+
+
+def abstract_train_state(
+    config: Config, optimizer: optax.GradientTransformation | None = None, *, model_fn=None
+) -> tuple[nnx.GraphDef, TrainState]:
+    """(graphdef, state of jax.ShapeDtypeStruct): the shapes of ``create_train_state`` without
+    computing any array (used as the restore target of a checkpoint)."""
+    optimizer = make_optimizer(config.optim) if optimizer is None else optimizer
+    # Pretrained weights do not change shapes: skip reading them here.
+    model_config = dataclasses.replace(config.model, pretrained_encoder="")
+    model_fn = model_fn or (lambda: build_model(model_config, seed=config.train.seed))
+    abstract_model = nnx.eval_shape(model_fn)
+    graphdef, params, batch_stats = split_model(abstract_model)
+    opt_state = jax.eval_shape(optimizer.init, params)
+    key_data = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0)))
+    scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    state = TrainState(scalar, params, batch_stats, opt_state, key_data, scalar)
+    return graphdef, state
