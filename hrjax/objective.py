@@ -256,6 +256,12 @@ def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step)
     augment_config = config.augment
     order = config.loss.compose_order
     gate_key, aug_key = jax.random.split(key)  # the gate's coin and the poses are independent
+    if "example_index" in batch:
+        # One key per example from its global index (added by the train step), so N devices
+        # draw the poses one device would; the gate's coin stays shared by the whole batch.
+        if not jnp.issubdtype(aug_key.dtype, jax.dtypes.prng_key):
+            aug_key = jax.random.wrap_key_data(aug_key)
+        aug_key = jax.vmap(lambda i: jax.random.fold_in(aug_key, i))(batch["example_index"])
     graphdef, pose_state = nnx.split(model.pose_nets)
     args = (
         pose_state,
@@ -267,12 +273,19 @@ def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step)
         aug_key,
     )
 
+    def with_batch_dependence(tree, image):
+        # Adds a zero computed from the batch: under shard_map, lax.cond needs both branches'
+        # outputs to vary across devices alike, and host-callback metrics or constant zeros
+        # would otherwise be device-invariant.
+        anchor = 0.0 * jnp.sum(image)
+        return jax.tree.map(lambda v: v + anchor.astype(v.dtype), tree)
+
     def run(pose_state, w_t, w_q, image, depth, K, key):
         pose_nets = nnx.merge(graphdef, pose_state)
         loss, terms = augment.augmentation_loss(
             pose_nets, w_t, w_q, image, depth, K, key, augment_config, order=order
         )
-        return (loss, dict(terms)), nnx.state(pose_nets)
+        return with_batch_dependence((loss, dict(terms)), image), nnx.state(pose_nets)
 
     always_on = augment_config.probability >= 1.0 and (
         augment_config.start_step <= 0
@@ -284,9 +297,9 @@ def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step)
     else:
         out_shape = jax.eval_shape(run, *args)[0]
 
-        def skip(pose_state, *_):
+        def skip(pose_state, w_t, w_q, image, *_):
             zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
-            return zeros, pose_state
+            return with_batch_dependence(zeros, image), pose_state
 
         active = augment.augmentation_gate(gate_key, step, augment_config)
         (loss, terms), new_state = jax.lax.cond(active, run, skip, *args)

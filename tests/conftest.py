@@ -5,7 +5,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
 import pytest
+
+# Compile time dominates this suite on CPU; what the tests check does not depend on XLA's
+# optimisation passes. HRJAX_TEST_OPTIMIZED=1 runs the suite with them.
+if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
+    jax.config.update("jax_disable_most_optimizations", True)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -26,13 +26,6 @@ from hrjax.geometry import inverse_warp, invert, mat_to_pose_vec, pose_vec_to_ma
 B, H, W = 2, 24, 40
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compile():
-    # Compile time dominates these tests; XLA's optimisations do not change what they check.
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
 
 
 def batch(dtype=np.float32, seed=0):

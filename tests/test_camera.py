@@ -11,7 +11,6 @@ import pytest
 
 from hrjax.geometry import MIN_DEPTH, backproject, pixel_grid, project, scale_intrinsics, transform_points
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 K_SKEW = np.array([[50.0, 0.7, 20.3], [0.0, 45.0, 11.6], [0.0, 0.0, 1.0]])
 

@@ -17,7 +17,6 @@ from hrjax.train.checkpoint import Checkpointer, flatten_state, unflatten_state
 from hrjax.train.loop import train
 from hrjax.train.state import abstract_train_state, create_train_state
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 BATCH = 4
 

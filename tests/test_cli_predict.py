@@ -21,7 +21,6 @@ from hrjax.inference import load_predictor, trajectory_metrics
 from hrjax.train.checkpoint import Checkpointer, write_config
 from hrjax.train.state import create_train_state
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 OVERRIDES = ["model.width=0.0625", "data.height=32", "data.width=64"]
 

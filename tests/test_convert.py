@@ -27,7 +27,6 @@ from hrjax.models.resnet import IMAGE_MEAN, IMAGE_STD
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 # Initialisation and compilation dominate here; float32 parity does not depend on XLA's optimisations.
-jax.config.update("jax_disable_most_optimizations", True)
 
 
 def _load_tool():

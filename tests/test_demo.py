@@ -17,7 +17,6 @@ from hrjax.cli import main
 from hrjax.data import read_depth, read_poses
 from hrjax.eval import depth_metrics, mean_depth_metrics
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 TOY = ["model.width=0.0625", "data.height=32", "data.width=64", "data.synthetic_sequences=1", "loss.num_scales=1",
        "data.synthetic_frames=6", "train.log_every=1", "train.batch_size=2"]

@@ -10,7 +10,6 @@ import pytest
 
 from hrjax.geometry import MIN_DEPTH, forward_warp, pose_vec_to_mat
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 H, W = 11, 16
 F = 14.0

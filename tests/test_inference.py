@@ -26,7 +26,6 @@ from hrjax.refinement import refine_poses
 from hrjax.train.checkpoint import Checkpointer, flatten_state, write_config
 from hrjax.train.state import create_train_state, merge_model
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 # Tiny networks at the smallest legal size: the numbers do not matter, the plumbing does.
 OVERRIDES = ["model.width=0.0625", "data.height=32", "data.width=64", "model.num_pose_nets=2"]

@@ -11,7 +11,6 @@ from jax.test_util import check_grads
 
 from hrjax.geometry import MIN_DEPTH, bilinear_sample, inverse_warp, pose_vec_to_mat
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 H, W = 12, 17
 K = np.array([[14.0, 0.0, 8.3], [0.0, 13.0, 5.7], [0.0, 0.0, 1.0]])

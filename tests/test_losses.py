@@ -11,13 +11,6 @@ from hrjax import losses
 from hrjax.errors import HrjaxError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compile():
-    # Compile time dominates these tests; XLA's optimisations do not change what they check.
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
 
 
 C1, C2 = 0.01**2, 0.03**2

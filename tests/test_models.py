@@ -14,7 +14,6 @@ from hrjax.errors import HrjaxError
 from hrjax.models import DepthDecoder, DepthNet, HRModel, PoseDecoder, PoseNet, ResNet18Encoder, count_params
 
 # Initialisation and compilation dominate here; the checks do not depend on XLA's optimisations.
-jax.config.update("jax_disable_most_optimizations", True)
 
 TINY = 1 / 16
 H, W = 64, 96

@@ -17,13 +17,6 @@ from hrjax.data.synthetic import synthetic_pair
 from hrjax.geometry import invert, inverse_warp, mat_to_pose_vec, pose_vec_to_mat
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compile():
-    # Compile time dominates these tests; XLA's optimisations do not change what they check.
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
 
 
 def random_inputs(B=2, H=16, W=24, num_scales=4, num_levels=2, seed=0):

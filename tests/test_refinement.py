@@ -31,13 +31,6 @@ from hrjax.geometry import (
 from hrjax.refinement import compose_residual, refine_poses
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compile():
-    # Compile time dominates these tests; XLA's optimisations do not change what they check.
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
 
 
 _warp = jax.vmap(lambda image, depth, T, K: inverse_warp(image, depth, T, K)[0])

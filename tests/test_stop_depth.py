@@ -21,13 +21,6 @@ from hrjax.models.model import HRModel
 B, H, W = 2, 64, 64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compile():
-    # Compile time dominates these tests; XLA's optimisations do not change what they check.
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
 
 
 def coarse_terms(terms: dict, num_levels: int) -> jax.Array:

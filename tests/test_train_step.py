@@ -18,7 +18,6 @@ from hrjax.config import Config, OptimConfig
 from hrjax.train.state import create_train_state, make_optimizer, make_schedule
 from hrjax.train.step import make_global_step, make_train_step, shard_train_step, step_key
 
-jax.config.update("jax_disable_most_optimizations", True)
 
 CONFIG = Config()
 KEY = jax.random.key_data(jax.random.key(3))
@@ -167,13 +166,7 @@ def test_step_key_is_a_function_of_rng_and_step():
 
 
 @pytest.mark.slow  # traces the full objective (about 20 s)
-@pytest.mark.parametrize("start_step", [
-    0,
-    pytest.param(5, marks=pytest.mark.xfail(strict=True, reason=(
-        "hrjax.objective._augmentation: under shard_map (check_vma) the lax.cond branches differ "
-        "in varying axes (skip returns invariant zeros); affects augment.start_step > 0 or "
-        "probability < 1, e.g. the official_code config"))),
-])
+@pytest.mark.parametrize("start_step", [0, 5])  # 5: the gated lax.cond path (official_code)
 def test_objective_traces_under_the_step(start_step):
     from hrjax.config import load_config
     from hrjax.train.distributed import make_data_mesh

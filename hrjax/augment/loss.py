@@ -64,8 +64,13 @@ def supervised_pose_loss(
 
 
 def sample_poses(key: jax.Array, batch_size: int, config: AugmentConfig, dtype=jnp.float32) -> jax.Array:
-    """(B, 4, 4) T_aug, one per example from ``jax.random.split(key, batch_size)``."""
-    keys = jax.random.split(key, batch_size)
+    """(B, 4, 4) T_aug, one per example: from ``jax.random.split(key, batch_size)``, or from
+    ``key`` itself when it is a (B,) array of typed per-example keys."""
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    per_example = jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.ndim == 1
+    if per_example and key.shape[0] != batch_size:
+        raise ValueError(f"{key.shape[0]} per-example keys for a batch of {batch_size}")
+    keys = key if per_example else jax.random.split(key, batch_size)
     return jax.vmap(sample_pose, in_axes=(0, None, None))(keys, config, dtype)
 
 
@@ -105,7 +110,7 @@ def augmentation_loss(
       pose_nets: M callables ``(target, reference) -> (B, 6)``.
       w_t, w_q: learnable scalars.
       image: (B, H, W, 3) X^t; depth: (B, H, W) its predicted depth (stop_gradient'ed here);
-      K: (B, 3, 3); key: PRNG key of this batch's poses.
+      K: (B, 3, 3); key: PRNG key of this batch's poses, or (B,) typed per-example keys.
 
     Returns the loss (without alpha_4) and named terms: those of ``supervised_pose_loss`` plus
     "aug/hit_fraction" and "aug/fill_fraction" (mean of H' and H3) and, for the Telea filler,

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import shutil
 import time
@@ -130,40 +129,11 @@ def evaluate_model(predictor, drive: TestDrive) -> tuple[dict, dict, np.ndarray,
     return depth_scores(drive.depths, depths), trajectory_metrics(drive.poses, trajectory), depths, trajectory
 
 
-class _TimeUp(Exception):
-    """Raised by ``_DeadlineSource`` when the time budget is spent (train() checkpoints at exit)."""
-
-
-class _DeadlineSource:
-    """A pair source that stops handing out examples after ``deadline`` (time.perf_counter())."""
-
-    def __init__(self, source, deadline: float):
-        self.source, self.deadline = source, deadline
-
-    def __len__(self) -> int:
-        return len(self.source)
-
-    def load(self, index: int, flip: bool = False):
-        if time.perf_counter() > self.deadline:
-            raise _TimeUp()
-        return self.source.load(index, flip)
-
-
 def train_for(config, workdir: Path, seconds: float, progress: bool) -> int:
-    """Trains until ``config.train.num_steps`` or until ``seconds`` have passed; returns the step.
+    """Trains until ``config.train.num_steps`` or until ``seconds`` have passed; returns the step."""
+    from hrjax.train.loop import train
 
-    Uses train(max_seconds=...) where the train loop has it; otherwise stops the data source at
-    the deadline (the loop checkpoints the last completed step on the way out).
-    """
-    from hrjax.train.loop import build_source, train
-
-    if "max_seconds" in inspect.signature(train).parameters:
-        return train(config, workdir, progress=progress, max_seconds=seconds).step
-    source = _DeadlineSource(build_source(config, workdir), time.perf_counter() + seconds)
-    try:
-        return train(config, workdir, progress=progress, source=source).step
-    except _TimeUp:
-        return -1  # the newest checkpoint tells the step
+    return train(config, workdir, progress=progress, max_seconds=seconds).step
 
 
 def _fmt(value) -> str:

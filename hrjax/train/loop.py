@@ -205,6 +205,7 @@ def train(
     source=None,
     progress: bool = True,
     async_checkpoints: bool = True,
+    max_seconds: float | None = None,
 ) -> TrainResult:
     """Trains ``config`` in ``workdir`` until step ``config.train.num_steps``.
 
@@ -215,6 +216,8 @@ def train(
       loss_fn, optimizer, model_fn, source: replace the objective, Adam, the HRModel built from
         ``config.model`` and the pair source of ``config.data`` (tests use small stand-ins).
       progress: show a tqdm bar (loss, steps per second) on stderr.
+      max_seconds: a time budget for the steps (the first step's compilation included): training
+        stops after the step that exceeds it and checkpoints as at any exit.
     """
     import jax
 
@@ -278,12 +281,14 @@ def train(
             finished = False
             try:
                 tick, tick_step = time.perf_counter(), step
-                while step < total:
+                deadline = None if max_seconds is None else tick + max_seconds
+                while step < total and (deadline is None or time.perf_counter() < deadline):
                     state, metrics = global_step(state, dist.shard_batch(next(batches), mesh))
                     step += 1
                     if bar is not None:
                         bar.update(1)
-                    if step % config.train.log_every == 0 or step == total:
+                    out_of_time = deadline is not None and time.perf_counter() >= deadline
+                    if step % config.train.log_every == 0 or step == total or out_of_time:
                         last = _host_metrics(metrics)
                         now = time.perf_counter()
                         rate = (step - tick_step) / max(now - tick, 1e-9)
