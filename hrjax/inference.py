@@ -217,8 +217,12 @@ def iterate_sequence(predictor: Predictor, reader, *, limit: int | None = None
 
 
 def predict_sequence(predictor: Predictor, reader, *, keep_depths: bool = True, limit: int | None = None,
-                     progress: bool = False) -> SequencePrediction:
-    """Depth of every frame and the trajectory chained from the consecutive pairs (t, t+1)."""
+                     progress: bool = False, on_batch=None) -> SequencePrediction:
+    """Depth of every frame and the trajectory chained from the consecutive pairs (t, t+1).
+
+    ``on_batch(indices, depths)``, when given, sees every batch's frame indices and depths as
+    they come (e.g. to write them to disk without keeping them).
+    """
     from hrjax.eval.odometry import chain_relative_poses
 
     total = len(reader) if limit is None else min(int(limit), len(reader))
@@ -229,7 +233,9 @@ def predict_sequence(predictor: Predictor, reader, *, keep_depths: bool = True, 
 
         bar = tqdm(total=total, desc="predict", unit="frame")
     try:
-        for _, _, batch_depths, batch_motions in iterate_sequence(predictor, reader, limit=limit):
+        for indices, _, batch_depths, batch_motions in iterate_sequence(predictor, reader, limit=limit):
+            if on_batch is not None:
+                on_batch(indices, batch_depths)
             if keep_depths:
                 depths.append(batch_depths)
             motions.append(batch_motions)

@@ -131,9 +131,8 @@ def _resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hrjax.eval.odometry import chain_relative_poses
     from hrjax.eval.trajectory_io import save_trajectory
-    from hrjax.inference import iterate_sequence, load_predictor
+    from hrjax.inference import load_predictor, predict_sequence
     from hrjax.viz import save_depth_png
 
     if args.limit is not None and args.limit < 1:
@@ -158,31 +157,19 @@ def run(args: argparse.Namespace) -> int:
     except OSError as err:
         raise HrjaxError(f"--out {out}: cannot create ({err})") from None
 
-    motions = []
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
+    def write_batch(indices, depths):
+        for index, depth in zip(indices, depths):
+            if args.full_size:
+                depth = _resize_depth(depth, size)
+            name = names[index]
+            if args.format in ("png", "both"):
+                write_depth_png16(depth_dir / f"{name}.png", depth)
+            if args.format in ("npy", "both"):
+                np.save(depth_dir / f"{name}.npy", depth.astype(np.float32))
+            save_depth_png(preview_dir / f"{name}.png", depth)
 
-        bar = tqdm(total=total, desc="predict", unit="frame")
-    try:
-        for indices, _, depths, batch_motions in iterate_sequence(predictor, reader, limit=total):
-            for index, depth in zip(indices, depths):
-                if args.full_size:
-                    depth = _resize_depth(depth, size)
-                name = names[index]
-                if args.format in ("png", "both"):
-                    write_depth_png16(depth_dir / f"{name}.png", depth)
-                if args.format in ("npy", "both"):
-                    np.save(depth_dir / f"{name}.npy", depth.astype(np.float32))
-                save_depth_png(preview_dir / f"{name}.png", depth)
-            motions.append(batch_motions)
-            if bar is not None:
-                bar.update(len(indices))
-    finally:
-        if bar is not None:
-            bar.close()
-    T_ref_from_tgt = np.concatenate(motions)[1:].astype(np.float64)
-    poses = chain_relative_poses(T_ref_from_tgt)
+    poses = predict_sequence(predictor, reader, keep_depths=False, limit=total,
+                             progress=not args.no_progress, on_batch=write_batch).poses
     save_trajectory(out / "trajectory.txt", poses)
     print(f"{total} frames from {args.images} (checkpoint step {predictor.step} of {predictor.workdir}, "
           f"intrinsics {calib}) -> {out}")
