@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from common import Row, format_table, machine_summary, write_json  # noqa: E402
 
+from hrjax import xla_options  # noqa: E402
 from hrjax.models import DepthNet, PoseNet, ResNet18Encoder, count_params  # noqa: E402
 
 try:  # torch is optional: without it only the hrjax columns are filled
@@ -77,7 +78,8 @@ def _functional(outputs) -> jax.Array:
 
 
 def jax_forward_backward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], object]:
-    """A jitted closure: training-mode forward, gradient of ``_functional`` w.r.t. all Params."""
+    """Jitted as hrjax jits (``hrjax.xla_options``): training-mode forward, gradient of ``_functional``
+    w.r.t. all Params."""
     net.train()
     graphdef, params, rest = nnx.split(net, nnx.Param, ...)
 
@@ -85,7 +87,7 @@ def jax_forward_backward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], ob
         model = nnx.merge(graphdef, params, rest, copy=True)
         return _functional(model(*inputs)), nnx.state(model, nnx.BatchStat)
 
-    grad_fn = jax.jit(jax.grad(loss, has_aux=True))
+    grad_fn = xla_options.jit(jax.grad(loss, has_aux=True))
     return lambda: grad_fn(params, rest, *inputs)
 
 
@@ -93,7 +95,7 @@ def jax_forward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], object]:
     """A jitted closure: evaluation-mode forward (running statistics)."""
     net.eval()
     graphdef, state = nnx.split(net)
-    apply = jax.jit(lambda state, *inputs: nnx.merge(graphdef, state)(*inputs))
+    apply = xla_options.jit(lambda state, *inputs: nnx.merge(graphdef, state)(*inputs))
     return lambda: apply(state, *inputs)
 
 

@@ -9,8 +9,9 @@ smoothness, Adam), when torch is installed. The +aug rows add the 6-DoF pose aug
 reference column is empty.
 
 Timing: hrjax and torch steps interleaved (one of each per round), medians after warm-up, the
-first hrjax call (compile + run) reported separately. Peak memory (``--memory``): max RSS of a
-fresh subprocess per configuration and framework (3 steps). Batch 4, random images.
+first hrjax call (compile + run) reported separately. Peak memory (``--memory``): the high-water
+mark of resident memory (VmHWM) of a fresh subprocess per configuration and framework (3 steps);
+not ``ru_maxrss``, which Linux carries over from the parent at fork and exec. Batch 4, random images.
 
     python benchmarks/bench_train_step.py [--quick] [--memory] [--scaling] [--json FILE]
 """
@@ -46,6 +47,7 @@ except ImportError:  # pragma: no cover - depends on the machine
 
 BATCH = 4
 CONFIG = "paper_table3b_augmentation"  # the paper's networks; M and augmentation set per row
+EXTRA_OVERRIDES_ENV = "HRJAX_BENCH_SET"
 
 
 def make_batch(batch: int, height: int, width: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -66,6 +68,8 @@ def make_config(num_pose_nets: int, augment: bool, height: int, width: int):
         f"data.width={width}",
         f"train.batch_size={BATCH}",
     ]
+    # --set KEY=VALUE of the command line, through the environment so that the memory workers see it.
+    overrides += json.loads(os.environ.get(EXTRA_OVERRIDES_ENV, "[]"))
     return load_config(CONFIG, overrides)
 
 
@@ -110,13 +114,14 @@ def row_name(num_pose_nets: int, augment: bool) -> str:
     return f"train_step/M{num_pose_nets}" + ("+aug" if augment else "")
 
 
-def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats: int, min_time: float):
-    """(Row, note): interleaved medians of the hrjax and torch steps."""
+def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats: int, min_time: float,
+            reference: bool = True):
+    """(Row, note): interleaved medians of the hrjax and torch steps (torch only with ``reference``)."""
     hr = HrjaxStep(num_pose_nets, augment, height, width)
     start = time.perf_counter()
     jax.block_until_ready(hr())
     first_s = time.perf_counter() - start
-    ref = TorchStep(num_pose_nets, height, width) if (torch is not None and not augment) else None
+    ref = TorchStep(num_pose_nets, height, width) if (torch is not None and reference and not augment) else None
     load_before = load_average()
     cpu_before = os.times()
     wall_before = time.perf_counter()
@@ -132,6 +137,18 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
     row = Row(row_name(num_pose_nets, augment), f"{BATCH}x{height}x{width}", hr_ms, ref_ms,
               reference="torch eager" if ref else "")
     return row, note
+
+
+def _peak_rss_gib() -> float:
+    """This process's resident-memory high-water mark (VmHWM), GiB; ru_maxrss where /proc is absent."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
 def peak_rss(framework: str, num_pose_nets: int, augment: bool, height: int, width: int) -> dict:
@@ -150,7 +167,7 @@ def _rss_worker(framework: str, num_pose_nets: str, augment: str, height: str, w
         step = HrjaxStep(m, aug, h, w)
         # Compile first, so that the compiler's own peak and the step's are told apart.
         compiled = step.step.lower(step.state, step.batch).compile()
-        out["maxrss_after_compile_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+        out["maxrss_after_compile_gib"] = _peak_rss_gib()
         analysis = compiled.memory_analysis()
         if analysis is not None:
             out["xla_temp_gib"] = analysis.temp_size_in_bytes / 2**30
@@ -160,7 +177,7 @@ def _rss_worker(framework: str, num_pose_nets: str, augment: str, height: str, w
         step = TorchStep(m, h, w)
     for _ in range(3):
         jax.block_until_ready(step())
-    out["maxrss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    out["maxrss_gib"] = _peak_rss_gib()
     print(json.dumps(out))
     return 0
 
@@ -179,14 +196,21 @@ def main(argv=None) -> int:
     parser.add_argument("--torch-threads", type=int, default=0,
                         help="torch.set_num_threads (0: torch's default); for a 1-core comparison that a "
                         "loaded machine disturbs less, run under `taskset -c 0` with --torch-threads 1")
+    parser.add_argument("--no-reference", action="store_true",
+                        help="skip the PyTorch step (e.g. on an accelerator, where it would run on the CPU)")
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="config overrides for the hrjax step, e.g. loss.remat=true")
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
     args = parser.parse_args(argv)
+    if args.set:
+        os.environ[EXTRA_OVERRIDES_ENV] = json.dumps(args.set)
     if torch is not None and args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
     if args.quick:
         args.shapes, args.rows, args.repeats = ["128x416"], ["M1"], 3
     print(machine_summary(), f"| torch {torch.__version__ if torch else 'not installed'}"
-          f" ({torch.get_num_threads() if torch else 0} threads) | XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+          f" ({torch.get_num_threads() if torch else 0} threads) | XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+          + (f" | --set {' '.join(args.set)}" if args.set else ""))
     configs = []
     for shape in args.shapes:
         h, w = (int(v) for v in shape.split("x"))
@@ -195,7 +219,7 @@ def main(argv=None) -> int:
             configs.append((int(m.lstrip("M")), aug == "aug", h, w))
     rows, notes = [], []
     for m, aug, h, w in configs:
-        row, note = measure(m, aug, h, w, args.repeats, args.min_time)
+        row, note = measure(m, aug, h, w, args.repeats, args.min_time, reference=not args.no_reference)
         rows.append(row)
         notes.append(note)
         print(format_table([row]), "\n" + note, flush=True)
@@ -212,10 +236,10 @@ def main(argv=None) -> int:
             rows.append(Row(f"memory/{row_name(m, aug)}", f"{BATCH}x{h}x{w}", jax_gib, torch_gib,
                             reference="peak RSS GiB (not ms)"))
     if args.scaling:
-        print("\nscaling (ms per step, hrjax and torch interleaved):")
+        print("\nscaling (ms per step" + ("" if args.no_reference else ", hrjax and torch interleaved") + "):")
         scale_rows = []
         for m, h, w in [(1, 128, 416), (1, 192, 640), (1, 256, 832), (2, 128, 416), (3, 128, 416), (4, 128, 416)]:
-            row, note = measure(m, False, h, w, max(3, args.repeats // 2), 0.0)
+            row, note = measure(m, False, h, w, max(3, args.repeats // 2), 0.0, reference=not args.no_reference)
             row.name = f"scaling/{row.name}"
             scale_rows.append((m, h * w, row))
             print("  " + note, flush=True)

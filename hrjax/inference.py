@@ -37,9 +37,9 @@ class Predictor:
     batch_size: int = 4
 
     def __post_init__(self):
-        import jax
         from flax import nnx
 
+        from hrjax import xla_options
         from hrjax.refinement import refine_poses
 
         self.model.eval()
@@ -56,8 +56,8 @@ class Predictor:
             tgt_depth = 1.0 / model.depth_net(target)[0]
             return refine_poses(list(model.pose_nets), target, reference, tgt_depth, K, order=order)[-1]
 
-        self._depth = jax.jit(depth_fn)
-        self._poses = jax.jit(poses_fn)
+        self._depth = xla_options.jit(depth_fn)
+        self._poses = xla_options.jit(poses_fn)
 
     def use_weights(self, other: "Predictor") -> None:
         """Takes ``other``'s weights (same config) and keeps this predictor's compiled functions."""

@@ -40,8 +40,12 @@ def ssim(a: ArrayLike, b: ArrayLike) -> jax.Array:
     a = jnp.asarray(a)
     b = jnp.asarray(b, a.dtype)
     C = a.shape[-1]
-    stats = box_mean_3x3(jnp.concatenate([a, b, a * a, b * b, a * b], axis=-1))
-    mu_a, mu_b, mean_aa, mean_bb, mean_ab = (stats[..., i * C : (i + 1) * C] for i in range(5))
+    # b's own statistics in a window of their own: where b is shared by many a (the target
+    # image across levels and scales under vmap), they are computed once and not differentiated.
+    stats_a = box_mean_3x3(jnp.concatenate([a, a * a, a * b], axis=-1))
+    stats_b = box_mean_3x3(jnp.concatenate([b, b * b], axis=-1))
+    mu_a, mean_aa, mean_ab = (stats_a[..., i * C : (i + 1) * C] for i in range(3))
+    mu_b, mean_bb = stats_b[..., :C], stats_b[..., C:]
     var_a = mean_aa - mu_a * mu_a
     var_b = mean_bb - mu_b * mu_b
     cov_ab = mean_ab - mu_a * mu_b

@@ -30,6 +30,7 @@ from jax.sharding import Mesh, PartitionSpec as P
 
 from hrjax.config import Config
 from hrjax.train.state import DATA_AXIS, TrainState, make_optimizer
+from hrjax.xla_options import jit as _jit
 
 # loss_fn(model, batch, key, step) -> (scalar loss, dict of named scalar terms)
 LossFn = Callable[[nnx.Module, Mapping[str, jax.Array], jax.Array, jax.Array], tuple[jax.Array, dict]]
@@ -156,10 +157,18 @@ def _shard_map(train_step, mesh: Mesh, axis_name: str):
     )
 
 
+def _platform(mesh: Mesh) -> str:
+    return mesh.devices.flat[0].platform
+
+
 def shard_train_step(train_step, mesh: Mesh, *, axis_name: str = DATA_AXIS, donate: bool = False):
     """``jax.jit(jax.shard_map(train_step))`` over ``mesh``: state and key replicated, the batch's
     leading axis split over ``axis_name``; takes and returns global arrays."""
-    return jax.jit(_shard_map(train_step, mesh, axis_name), donate_argnums=(0,) if donate else ())
+    return _jit(
+        _shard_map(train_step, mesh, axis_name),
+        platform=_platform(mesh),
+        donate_argnums=(0,) if donate else (),
+    )
 
 
 def pmap_train_step(train_step, *, axis_name: str = DATA_AXIS):
@@ -184,7 +193,7 @@ def make_global_step(train_step, mesh: Mesh, *, axis_name: str = DATA_AXIS, dona
     """
     sharded = _shard_map(train_step, mesh, axis_name)
 
-    @functools.partial(jax.jit, donate_argnums=(0,) if donate else ())
+    @functools.partial(_jit, platform=_platform(mesh), donate_argnums=(0,) if donate else ())
     def global_step(state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, Any]]:
         return sharded(state, batch, jax.random.key_data(step_key(state)))
 

@@ -1,0 +1,168 @@
+"""Every convolution of the paper's networks, one by one: forward, input gradient, kernel gradient.
+
+For each convolution of the DepthNet (ResNet18 encoder + Monodepth2 decoder on the 2B images)
+and of one PoseNet (encoder on the 2B 6-channel pairs + pose decoder) at the train step's
+shapes, the three parts are timed separately with
+
+* hrjax: ``lax.conv_general_dilated`` jitted with ``hrjax.xla_options`` (convolutions on XLA's
+  Eigen kernels),
+* xla-default: the same jitted without options (convolutions in XLA's YNNPACK fusion),
+* torch: ``F.conv2d`` and ``torch.nn.grad.conv2d_input`` / ``conv2d_weight`` when installed.
+
+Rows ``convs/<layer>/<part>`` have hrjax against torch; rows ``convs/ynn/<layer>/<part>`` the
+XLA default against torch. The totals weight each convolution by how often the networks use it.
+The stem's input gradient is never needed in training (its input is the image) but is listed.
+
+    python benchmarks/bench_convs.py [--height 128 --width 416 --batch 4] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import Row, format_table, machine_summary, time_fn, write_json  # noqa: E402
+
+from hrjax import xla_options  # noqa: E402
+
+try:  # torch is optional
+    import torch
+    import torch.nn.functional as F
+except ImportError:  # pragma: no cover - depends on the machine
+    torch = None
+
+ENCODER_CHANNELS = (64, 64, 128, 256, 512)
+DECODER_CHANNELS = (16, 32, 64, 128, 256)
+
+
+def encoder_convs(prefix: str, n: int, h: int, w: int, cin: int) -> list[tuple]:
+    """(name, count, (N, H, W, Cin), Cout, k, stride, pad) of torchvision's ResNet18."""
+    convs = [(f"{prefix}.conv1", 1, (n, h, w, cin), 64, 7, 2, 3)]
+    h, w, c = h // 4, w // 4, 64
+    convs.append((f"{prefix}.layer1", 4, (n, h, w, c), 64, 3, 1, 1))
+    for i, cout in enumerate(ENCODER_CHANNELS[2:]):
+        convs.append((f"{prefix}.layer{i + 2}.stride2", 1, (n, h, w, c), cout, 3, 2, 1))
+        convs.append((f"{prefix}.layer{i + 2}.downsample", 1, (n, h, w, c), cout, 1, 2, 0))
+        h, w, c = h // 2, w // 2, cout
+        convs.append((f"{prefix}.layer{i + 2}", 3, (n, h, w, c), cout, 3, 1, 1))
+    return convs
+
+
+def network_convs(batch: int, height: int, width: int) -> list[tuple]:
+    """All convolutions of a train step with one PoseNet (both directions: 2B examples)."""
+    n = 2 * batch
+    convs = encoder_convs("depth.encoder", n, height, width, 3)
+    for i in range(4, -1, -1):  # Monodepth2's decoder; its reflect-padded 3x3s timed with zero padding
+        h, w = height >> (i + 1), width >> (i + 1)
+        cin = ENCODER_CHANNELS[4] if i == 4 else DECODER_CHANNELS[i + 1]
+        convs.append((f"depth.upconv{i}_0", 1, (n, h, w, cin), DECODER_CHANNELS[i], 3, 1, 1))
+        skip = ENCODER_CHANNELS[i - 1] if i > 0 else 0
+        convs.append((f"depth.upconv{i}_1", 1, (n, 2 * h, 2 * w, DECODER_CHANNELS[i] + skip), DECODER_CHANNELS[i], 3, 1, 1))
+        if i < 4:
+            convs.append((f"depth.dispconv{i}", 1, (n, 2 * h, 2 * w, DECODER_CHANNELS[i]), 1, 3, 1, 1))
+    convs += encoder_convs("pose.encoder", n, height, width, 6)
+    h, w = height // 32, width // 32
+    convs += [
+        ("pose.squeeze", 1, (n, h, w, 512), 256, 1, 1, 0),
+        ("pose.pose0_1", 2, (n, h, w, 256), 256, 3, 1, 1),
+        ("pose.pose2", 1, (n, h, w, 256), 6, 1, 1, 0),
+    ]
+    return convs
+
+
+def _conv(x, w, stride, pad):
+    return lax.conv_general_dilated(
+        x, w, (stride, stride), [(pad, pad), (pad, pad)], dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
+def jax_parts(x, w, dy, stride, pad, options) -> dict[str, float]:
+    jit = lambda f: jax.jit(f, compiler_options=options or None)  # noqa: E731
+    fwd = jit(lambda x, w: _conv(x, w, stride, pad))
+    dx = jit(lambda x, w, dy: jax.vjp(lambda x: _conv(x, w, stride, pad), x)[1](dy)[0])
+    dw = jit(lambda x, w, dy: jax.vjp(lambda w: _conv(x, w, stride, pad), w)[1](dy)[0])
+    return {
+        "fwd": time_fn(lambda: fwd(x, w), warmup=2, repeats=5).median_ms,
+        "dx": time_fn(lambda: dx(x, w, dy), warmup=2, repeats=5).median_ms,
+        "dw": time_fn(lambda: dw(x, w, dy), warmup=2, repeats=5).median_ms,
+    }
+
+
+def torch_parts(x, w, dy, stride, pad) -> dict[str, float]:
+    if torch is None:
+        return {"fwd": math.nan, "dx": math.nan, "dw": math.nan}
+    xt = torch.from_numpy(np.asarray(x).transpose(0, 3, 1, 2).copy())
+    wt = torch.from_numpy(np.asarray(w).transpose(3, 2, 0, 1).copy())
+    dyt = torch.from_numpy(np.asarray(dy).transpose(0, 3, 1, 2).copy())
+
+    def fwd():
+        with torch.no_grad():
+            return F.conv2d(xt, wt, stride=stride, padding=pad)
+
+    return {
+        "fwd": time_fn(fwd, warmup=2, repeats=5).median_ms,
+        "dx": time_fn(lambda: torch.nn.grad.conv2d_input(xt.shape, wt, dyt, stride=stride, padding=pad),
+                      warmup=2, repeats=5).median_ms,
+        "dw": time_fn(lambda: torch.nn.grad.conv2d_weight(xt, wt.shape, dyt, stride=stride, padding=pad),
+                      warmup=2, repeats=5).median_ms,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--height", type=int, default=128)
+    parser.add_argument("--width", type=int, default=416)
+    parser.add_argument("--batch", type=int, default=4, help="train batch B (the networks see 2B)")
+    parser.add_argument("--no-default", action="store_true", help="skip the XLA-default (YNNPACK) column")
+    parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
+    args = parser.parse_args(argv)
+    options = xla_options.compiler_options()
+    print(machine_summary(), f"| hrjax compiler options {options}")
+    rng = np.random.default_rng(0)
+    rows, totals = [], {}
+    print(f"{'convolution':26s} {'n':>2s} {'input':>20s} {'Co':>4s} {'k':>2s} {'s':>2s} | part:"
+          "  hrjax  xla-default  torch (ms)")
+    for name, count, shape, cout, k, stride, pad in network_convs(args.batch, args.height, args.width):
+        x = jnp.asarray(rng.standard_normal(shape, np.float32))
+        w = jnp.asarray(rng.standard_normal((k, k, shape[-1], cout), np.float32) * 0.1)
+        dy = jnp.asarray(rng.standard_normal(_conv(x, w, stride, pad).shape, np.float32))
+        ours = jax_parts(x, w, dy, stride, pad, options)
+        default = ours if args.no_default else jax_parts(x, w, dy, stride, pad, {})
+        ref = torch_parts(x, w, dy, stride, pad)
+        shape_text = "x".join(map(str, shape)) + f"->{cout} k{k} s{stride}"
+        for part in ("fwd", "dx", "dw"):
+            rows.append(Row(f"convs/{name}/{part}", shape_text, ours[part], ref[part], reference="torch"))
+            if not args.no_default:
+                rows.append(Row(f"convs/ynn/{name}/{part}", shape_text, default[part], ref[part], reference="torch"))
+            for column, value in (("hrjax", ours[part]), ("xla-default", default[part]), ("torch", ref[part])):
+                key = (column, part)
+                totals[key] = totals.get(key, 0.0) + count * value
+        print(f"{name:26s} {count:2d} {str(shape):>20s} {cout:4d} {k:2d} {stride:2d} | " + "  ".join(
+            f"{p} {ours[p]:6.1f} {default[p]:6.1f} {ref[p]:6.1f}" for p in ("fwd", "dx", "dw")), flush=True)
+    print("\ntotals over the networks' convolutions (ms, weighted by use):")
+    for column in ("hrjax", "xla-default", "torch"):
+        parts = [totals[(column, p)] for p in ("fwd", "dx", "dw")]
+        print(f"  {column:12s} fwd {parts[0]:7.0f}  dx {parts[1]:7.0f}  dw {parts[2]:7.0f}  all {sum(parts):7.0f}")
+    shape = f"2x{args.batch}x{args.height}x{args.width}"
+    for column in ("hrjax", "xla-default"):
+        for part in ("fwd", "dx", "dw"):
+            rows.append(Row(f"convs/total/{column}/{part}", shape, totals[(column, part)], totals[("torch", part)],
+                            reference="torch"))
+    print()
+    print(format_table([r for r in rows if r.name.startswith("convs/total/")]))
+    if args.json:
+        write_json(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""XLA compiler options that hrjax's jitted steps and predictors are compiled with.
+
+On CPU, XLA hands every convolution to its YNNPACK library fusion by default. For the paper's
+networks that path was much slower than XLA's Eigen convolutions, above all for kernel gradients
+(the 7x7 stem's: 211 against 33 ms; all convolutions of one train step together: 3.8 against
+2.1 s; ``benchmarks/bench_convs.py``), so hrjax keeps YNNPACK for dots and reductions (which
+it speeds up) and leaves convolutions to Eigen. The result of every operation is unchanged; only
+the kernels that compute it differ.
+
+The options are passed per ``jax.jit`` (``compiler_options=``), not through the process-wide
+``XLA_FLAGS``: nothing else in the process is affected, and a user who sets
+``--xla_cpu_experimental_ynn_fusion_type`` in ``XLA_FLAGS`` keeps their own choice.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+YNN_FUSION_OPTION = "xla_cpu_experimental_ynn_fusion_type"
+# Dots and reductions (BatchNorm statistics, loss means) stay on YNNPACK; convolutions
+# (LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION) and elementwise fusions do not.
+CPU_YNN_FUSION_TYPES = "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"
+
+
+@functools.cache
+def _option_accepted(name: str, value: str) -> bool:
+    """Whether this jaxlib's CPU compiler knows the option (it is experimental, so it may go)."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(1.0).compile()
+    except Exception:  # noqa: BLE001 - any rejection means "do not pass it"
+        return False
+    return True
+
+
+def compiler_options(platform: str | None = None) -> dict[str, Any]:
+    """The compiler options for jitted functions that run on ``platform`` (default: JAX's backend).
+
+    Empty except on CPU, and empty there too when ``XLA_FLAGS`` already sets the YNNPACK fusion
+    types or when the installed XLA does not know the option.
+    """
+    platform = platform or jax.default_backend()
+    if platform != "cpu" or YNN_FUSION_OPTION in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    if not _option_accepted(YNN_FUSION_OPTION, CPU_YNN_FUSION_TYPES):
+        return {}
+    return {YNN_FUSION_OPTION: CPU_YNN_FUSION_TYPES}
+
+
+def jit(fun: Callable, *, platform: str | None = None, **jit_kwargs) -> Callable:
+    """``jax.jit(fun, **jit_kwargs)`` with ``compiler_options(platform)``."""
+    return jax.jit(fun, compiler_options=compiler_options(platform) or None, **jit_kwargs)

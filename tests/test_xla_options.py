@@ -1,0 +1,87 @@
+"""hrjax.xla_options: which compiler options, where they apply, and that results do not change."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from hrjax import xla_options
+
+
+def _conv(x, w):
+    return lax.conv_general_dilated(x, w, (2, 2), [(3, 3), (3, 3)], dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _conv_grads(x, w, dy):
+    _, vjp = jax.vjp(_conv, x, w)
+    return vjp(dy)
+
+
+def _inputs():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((2, 16, 24, 3), np.float32)
+    w = rng.standard_normal((7, 7, 3, 8), np.float32)
+    dy = rng.standard_normal(_conv(x, w).shape, np.float32)
+    return x, w, dy
+
+
+def test_options_only_on_cpu(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert xla_options.compiler_options("gpu") == {}
+    assert xla_options.compiler_options("tpu") == {}
+    cpu = xla_options.compiler_options("cpu")
+    assert cpu == {xla_options.YNN_FUSION_OPTION: xla_options.CPU_YNN_FUSION_TYPES}
+    assert "INDIVIDUAL_CONVOLUTION" not in cpu[xla_options.YNN_FUSION_OPTION]
+
+
+def test_user_xla_flags_win(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=-REDUCE")
+    assert xla_options.compiler_options("cpu") == {}
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the options are CPU options")
+def test_convolutions_leave_the_ynn_fusion(monkeypatch):
+    """The reason for the option: no convolution is compiled into a YNNPACK library fusion."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    x, w, dy = _inputs()
+    hlo = xla_options.jit(_conv_grads).lower(x, w, dy).compile().as_text()
+    fusions = [line for line in hlo.splitlines() if '"kind":"__ynn_fusion"' in line]
+    assert "convolution(" in hlo
+    assert not any("convolution" in line or "conv_general_dilated" in line for line in fusions), fusions
+
+
+def test_results_do_not_change():
+    """Same convolution values and gradients with and without the options (float rounding only)."""
+    x, w, dy = _inputs()
+    plain = jax.jit(_conv_grads)(x, w, dy)
+    ours = xla_options.jit(_conv_grads)(x, w, dy)
+    for a, b in zip(plain, ours):
+        scale = float(jnp.max(jnp.abs(a)))
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=2e-6 * scale)
+    np.testing.assert_allclose(
+        np.asarray(xla_options.jit(_conv)(x, w)), np.asarray(jax.jit(_conv)(x, w)), rtol=0, atol=1e-5
+    )
+
+
+def test_train_step_is_compiled_with_the_options(monkeypatch):
+    """make_global_step's executable carries the option (the step the loop and benchmarks run)."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    from jax.sharding import Mesh
+
+    from hrjax.train.state import DATA_AXIS
+    from hrjax.train.step import make_global_step
+
+    expected = xla_options.compiler_options(jax.devices()[0].platform) or None  # warms the probe's cache
+    calls = []
+    real_jit = jax.jit
+
+    def recording_jit(fun, **kwargs):
+        calls.append(kwargs.get("compiler_options"))
+        return real_jit(fun, **kwargs)
+
+    monkeypatch.setattr(xla_options.jax, "jit", recording_jit)
+    mesh = Mesh(np.array(jax.devices()[:1]), (DATA_AXIS,))
+    make_global_step(lambda state, batch, key: (state, {}), mesh)
+    assert calls == [expected]
+    assert jax.default_backend() != "cpu" or expected
