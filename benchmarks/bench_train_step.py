@@ -152,8 +152,8 @@ def _peak_rss_gib() -> float:
 
 
 def peak_rss(framework: str, num_pose_nets: int, augment: bool, height: int, width: int) -> dict:
-    """Max RSS (GiB) of a fresh process that builds the step and runs 3 steps (``maxrss_gib``);
-    for JAX also the max RSS right after compiling and XLA's temp/argument buffer sizes."""
+    """Peak resident memory (VmHWM, GiB) of a fresh process that builds the step and runs 3 steps
+    (``maxrss_gib``); for JAX also the peak right after compiling and XLA's temp/argument sizes."""
     cmd = [sys.executable, os.path.abspath(__file__), "--_rss-worker", framework, str(num_pose_nets),
            str(int(augment)), str(height), str(width)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -199,7 +199,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the PyTorch step (e.g. on an accelerator, where it would run on the CPU)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                        help="config overrides for the hrjax step, e.g. loss.remat=true")
+                        help="config overrides for the hrjax step, e.g. augment.filler=diffuse")
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
     args = parser.parse_args(argv)
     if args.set:
@@ -228,7 +228,8 @@ def main(argv=None) -> int:
         for m, aug, h, w in configs:
             jax_rss = peak_rss("jax", m, aug, h, w)
             jax_gib = jax_rss["maxrss_gib"]
-            torch_gib = peak_rss("torch", m, aug, h, w)["maxrss_gib"] if torch is not None and not aug else math.nan
+            torch_gib = (peak_rss("torch", m, aug, h, w)["maxrss_gib"]
+                         if torch is not None and not aug and not args.no_reference else math.nan)
             print(f"  {row_name(m, aug)} {h}x{w}: hrjax {jax_gib:.2f} (after compile "
                   f"{jax_rss['maxrss_after_compile_gib']:.2f}, XLA temp {jax_rss.get('xla_temp_gib', math.nan):.2f}, "
                   f"args {jax_rss.get('xla_argument_gib', math.nan):.2f})  torch {torch_gib:.2f}  "

@@ -11,7 +11,7 @@ out="${1:-${OUT:-/tmp/hrjax_gpu_check}}"
 mkdir -p "$out"
 python="${PYTHON:-python3}"
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
-# The CPU reference in step 1 and the host side of the data may use every core.
+# Allocate GPU memory as needed rather than 75 % up front (two processes run in turn).
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 
 status=0

@@ -2,10 +2,10 @@
 
 On CPU, XLA hands every convolution to its YNNPACK library fusion by default. For the paper's
 networks that path was much slower than XLA's Eigen convolutions, above all for kernel gradients
-(the 7x7 stem's: 211 against 33 ms; all convolutions of one train step together: 3.8 against
+(the 7x7 stem's: 226 against 28 ms; all convolutions of one train step together: 3.8 against
 2.1 s; ``benchmarks/bench_convs.py``), so hrjax keeps YNNPACK for dots and reductions (which
-it speeds up) and leaves convolutions to Eigen. The result of every operation is unchanged; only
-the kernels that compute it differ.
+it speeds up) and leaves convolutions to Eigen. Only the kernels differ: results agree to float
+rounding (they sum in another order).
 
 The options are passed per ``jax.jit`` (``compiler_options=``), not through the process-wide
 ``XLA_FLAGS``: nothing else in the process is affected, and a user who sets
