@@ -36,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import Row, format_table, machine_summary, write_json  # noqa: E402
+from common import Row, machine_summary, report  # noqa: E402
 
 from hrjax.augment import (  # noqa: E402
     augmented_views,
@@ -230,11 +230,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     shapes = [tuple(int(s) for s in shape.lower().split("x")) for shape in args.shapes]
     rows = run(shapes, args.repeats, args.width, not args.no_steps, args.stat)
-    print()
-    print(format_table(rows))
-    if args.json:
-        write_json(args.json, rows)
-    return 0
+    return report(rows, args.json)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ from jax import lax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import Row, format_table, machine_summary, time_fn, write_json  # noqa: E402
+from common import Row, machine_summary, report, time_fn  # noqa: E402
 
 from hrjax import xla_options  # noqa: E402
 
@@ -157,11 +157,7 @@ def main(argv=None) -> int:
         for part in ("fwd", "dx", "dw"):
             rows.append(Row(f"convs/total/{column}/{part}", shape, totals[(column, part)], totals[("torch", part)],
                             reference="torch"))
-    print()
-    print(format_table([r for r in rows if r.name.startswith("convs/total/")]))
-    if args.json:
-        write_json(args.json, rows)
-    return 0
+    return report(rows, args.json, shown=[r for r in rows if r.name.startswith("convs/total/")])
 
 
 if __name__ == "__main__":

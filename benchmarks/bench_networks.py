@@ -26,7 +26,7 @@ from flax import nnx
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import Row, format_table, machine_summary, write_json  # noqa: E402
+from common import Row, format_table, machine_summary, report  # noqa: E402
 
 from hrjax import xla_options  # noqa: E402
 from hrjax.models import DepthNet, PoseNet, ResNet18Encoder, count_params  # noqa: E402
@@ -179,12 +179,7 @@ def main(argv=None) -> int:
             rows += new_rows
             notes.append(f"{name} {shape}: {note}")
             print(format_table(new_rows), flush=True)
-    print()
-    print(format_table(rows))
-    print("\n".join(notes))
-    if args.json:
-        write_json(args.json, rows)
-    return 0
+    return report(rows, args.json, notes=notes)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from bench_networks import load_average, time_interleaved  # noqa: E402
-from common import Row, format_table, machine_summary, write_json  # noqa: E402
+from common import Row, format_table, machine_summary, report  # noqa: E402
 
 from hrjax.config import load_config  # noqa: E402
 
@@ -251,12 +251,7 @@ def main(argv=None) -> int:
             print(f"{m:2d} {pixels:8d} {pixels / base_pixels:8.2f} {row.hrjax_ms:9.0f} "
                   f"{row.hrjax_ms / base.hrjax_ms:5.2f} {row.reference_ms:9.0f} {row.reference_ms / base.reference_ms:5.2f}")
         rows += [r for _, _, r in scale_rows]
-    print()
-    print(format_table(rows))
-    print("\n".join(notes))
-    if args.json:
-        write_json(args.json, rows)
-    return 0
+    return report(rows, args.json, notes=notes)
 
 
 if __name__ == "__main__":

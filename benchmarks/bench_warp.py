@@ -28,10 +28,9 @@ from common import (  # noqa: E402
     Row,
     bandwidth_floor_ms,
     copy_bandwidth_gbs,
-    format_table,
     machine_summary,
+    report,
     time_fn,
-    write_json,
 )
 
 from hrjax.geometry import forward_warp, inverse_warp, pose_vec_to_mat  # noqa: E402
@@ -258,11 +257,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     shapes = [tuple(int(s) for s in shape.lower().split("x")) for shape in args.shapes]
     rows = run(shapes, args.repeats, args.min_time)
-    print()
-    print(format_table(rows))
-    if args.json:
-        write_json(args.json, rows)
-    return 0
+    return report(rows, args.json)
 
 
 if __name__ == "__main__":

@@ -142,6 +142,21 @@ def write_json(path: str | os.PathLike, rows: Iterable[Row]) -> None:
         f.write("\n")
 
 
+def report(rows: Sequence[Row], json_path: str | os.PathLike | None, *, notes: Sequence[str] = (),
+           shown: Sequence[Row] | None = None) -> int:
+    """End of a benchmark run: the table of ``shown`` (default all rows), the notes, the JSON file.
+
+    Returns 0, the script's exit status.
+    """
+    print()
+    print(format_table(rows if shown is None else shown))
+    if notes:
+        print("\n".join(notes))
+    if json_path:
+        write_json(json_path, rows)
+    return 0
+
+
 def machine_summary() -> str:
     """One line describing where the numbers were measured."""
     import platform

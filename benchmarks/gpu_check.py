@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from bench_warp import BATCH, _linear_loss, _warp_batch, make_inputs  # noqa: E402
-from common import Row, format_table, time_fn, write_json  # noqa: E402
+from common import Row, report, time_fn  # noqa: E402
 
 from hrjax.geometry import forward_warp, pose_vec_to_mat  # noqa: E402
 
@@ -100,9 +100,7 @@ def main(argv=None) -> int:
           f"{'ok' if ok else 'FAIL'}")
     rows = [Row(f"gpu/{name}", f"{BATCH}x{H}x{W}", times["accelerator"][name], times["cpu"][name],
                 reference="same kernel on the CPU") for name in times["accelerator"]]
-    print(format_table(rows))
-    if args.json:
-        write_json(args.json, rows)
+    report(rows, args.json)
     return 1 if failures else 0
 
 
