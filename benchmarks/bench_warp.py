@@ -4,7 +4,10 @@ References: a PyTorch Monodepth2-style warp (backproject / project + ``grid_samp
 same gradients, when torch is installed (it is not a dependency), and NumPy's ``minimum.at``
 z-buffer for the splat. Batch of 4 in float32; medians after warm-up.
 
-    python benchmarks/bench_warp.py [--shapes 256x832 128x416] [--repeats 30] [--json FILE]
+    python benchmarks/bench_warp.py [--shapes 256x832 128x416] [--repeats 30] [--json FILE] [--xla]
+
+On CPU the hrjax rows run the C++ kernels of ``hrjax.kernels``; ``--xla`` adds "<name>[xla]" rows
+for the pure-JAX implementation, which is what GPU and TPU run.
 
 The forward+backward rows differentiate what training differentiates: the target depth, the
 pose vector and the reference depth (through the sampled reference depth); the reference image
@@ -14,6 +17,7 @@ is data, so neither side computes an image gradient.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import sys
@@ -67,22 +71,26 @@ def make_inputs(batch: int, height: int, width: int, seed: int = 0) -> dict[str,
 # ----------------------------------------------------------------------------- hrjax
 
 
-def _warp_batch(image, tgt_depth, pose_vec, K, ref_depth):
-    return jax.vmap(lambda i, d, p, k, r: inverse_warp(i, d, pose_vec_to_mat(p), k, ref_depth=r))(
-        image, tgt_depth, pose_vec, K, ref_depth
-    )
+def _warp_batch(image, tgt_depth, pose_vec, K, ref_depth, implementation=None):
+    def warp(i, d, p, k, r):
+        return inverse_warp(i, d, pose_vec_to_mat(p), k, ref_depth=r, implementation=implementation)
+
+    return jax.vmap(warp)(image, tgt_depth, pose_vec, K, ref_depth)
 
 
-def _linear_loss(tgt_depth, pose_vec, ref_depth, image, K, cot_image, cot_proj, cot_sampled):
-    warped, _, proj, sampled = _warp_batch(image, tgt_depth, pose_vec, K, ref_depth)
+def _linear_loss(tgt_depth, pose_vec, ref_depth, image, K, cot_image, cot_proj, cot_sampled,
+                 implementation=None):
+    warped, _, proj, sampled = _warp_batch(image, tgt_depth, pose_vec, K, ref_depth, implementation)
     return jnp.sum(warped * cot_image) + jnp.sum(proj * cot_proj) + jnp.sum(sampled * cot_sampled)
 
 
-def hrjax_fns(x):
+def hrjax_fns(x, implementation=None):
+    """The timed hrjax functions; implementation "xla" is the pure-JAX path (GPU and TPU's)."""
     args = {k: jnp.asarray(v) for k, v in x.items()}
-    fwd = jax.jit(_warp_batch)
-    grad = jax.jit(jax.value_and_grad(_linear_loss, argnums=(0, 1, 2)))
-    splat = jax.jit(jax.vmap(forward_warp))
+    fwd = jax.jit(functools.partial(_warp_batch, implementation=implementation))
+    grad = jax.jit(jax.value_and_grad(
+        functools.partial(_linear_loss, implementation=implementation), argnums=(0, 1, 2)))
+    splat = jax.jit(jax.vmap(functools.partial(forward_warp, implementation=implementation)))
     T = jax.vmap(pose_vec_to_mat)(args["pose_vec"])
     return {
         "inverse_warp/forward": lambda: fwd(
@@ -218,7 +226,7 @@ FLOATS_PER_PIXEL = {
 }
 
 
-def run(shapes, repeats: int, min_time_s: float) -> list[Row]:
+def run(shapes, repeats: int, min_time_s: float, with_xla: bool = False) -> list[Row]:
     bandwidth = copy_bandwidth_gbs()
     print(f"# {machine_summary()}; measured copy bandwidth {bandwidth:.1f} GB/s")
     rows = []
@@ -226,7 +234,10 @@ def run(shapes, repeats: int, min_time_s: float) -> list[Row]:
         H, W = shape
         x = make_inputs(BATCH, H, W)
         ours = hrjax_fns(x)
+        if with_xla:  # the same kernels without hrjax.kernels: "<name>[xla]" rows
+            ours.update({f"{k}[xla]": fn for k, fn in hrjax_fns(x, "xla").items()})
         refs = {**torch_fns(x), **numpy_fns(x)}
+        refs.update({f"{k}[xla]": fn for k, fn in refs.items()})
         for name, fn in ours.items():
             t_ours = time_fn(fn, warmup=3, repeats=repeats, min_time_s=min_time_s)
             ref_ms, ref_name = math.nan, ""
@@ -236,8 +247,8 @@ def run(shapes, repeats: int, min_time_s: float) -> list[Row]:
                     time_fn(c, warmup=2, repeats=repeats, min_time_s=min_time_s).median_ms
                     for c in candidates
                 )
-                ref_name = "numpy minimum.at" if name == "forward_warp" else "torch grid_sample"
-            nbytes = FLOATS_PER_PIXEL[name] * F32 * BATCH * H * W
+                ref_name = "numpy minimum.at" if name.startswith("forward_warp") else "torch grid_sample"
+            nbytes = FLOATS_PER_PIXEL[name.removesuffix("[xla]")] * F32 * BATCH * H * W
             row = Row(
                 name=name, shape=f"{BATCH}x{H}x{W}", hrjax_ms=t_ours.median_ms,
                 reference_ms=ref_ms, floor_ms=bandwidth_floor_ms(nbytes, bandwidth),
@@ -254,9 +265,11 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds of timed work per entry")
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
+    parser.add_argument("--xla", action="store_true",
+                        help="also time the pure-JAX warps (implementation='xla', as on GPU/TPU)")
     args = parser.parse_args(argv)
     shapes = [tuple(int(s) for s in shape.lower().split("x")) for shape in args.shapes]
-    rows = run(shapes, args.repeats, args.min_time)
+    rows = run(shapes, args.repeats, args.min_time, args.xla)
     return report(rows, args.json)
 
 

@@ -13,6 +13,7 @@ with the CPU's time as the reference.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -24,6 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_warp import BATCH, _linear_loss, _warp_batch, make_inputs  # noqa: E402
 from common import Row, report, time_fn  # noqa: E402
 
+import hrjax.kernels  # noqa: E402
 from hrjax.geometry import forward_warp, pose_vec_to_mat  # noqa: E402
 
 # Relative tolerances (max |a - b| / max |b|) for float32 kernels that differ only in summation
@@ -37,10 +39,12 @@ MAX_FLIPPED = 1e-4
 
 
 def kernels():
-    """The jitted kernels; each runs where its (committed) arguments are."""
-    fwd = jax.jit(_warp_batch)
-    grad = jax.jit(jax.grad(_linear_loss, argnums=(0, 1, 2)))
-    splat = jax.jit(jax.vmap(forward_warp))
+    """The jitted kernels; each runs where its (committed) arguments are. With the C++ kernels
+    built, the CPU side runs them and the accelerator the pure-JAX warps (platform_dependent)."""
+    impl = "cpu_kernels" if hrjax.kernels.available() else None
+    fwd = jax.jit(functools.partial(_warp_batch, implementation=impl))
+    grad = jax.jit(jax.grad(functools.partial(_linear_loss, implementation=impl), argnums=(0, 1, 2)))
+    splat = jax.jit(jax.vmap(functools.partial(forward_warp, implementation=impl)))
     return fwd, grad, splat
 
 

@@ -10,16 +10,21 @@ would then be broken by the index instead of the depth. A lexicographic ``lax.so
 too but several times slower on CPU (see benchmarks/bench_warp.py).
 
 Under ``jax.vmap`` the scatter runs once over the flattened batch (``custom_vmap``) instead of
-as a batched scatter, which XLA's CPU backend executes much more slowly.
+as a batched scatter, which XLA's CPU backend executes much more slowly. On CPU the z-buffer is
+a C++ loop over the points in source order (``hrjax.kernels``): the first point of the smallest
+depth wins, which is the same rule.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 from jax import custom_batching
 from jax.typing import ArrayLike
 
+from hrjax import kernels
 from hrjax.geometry.camera import MIN_DEPTH, backproject_xyz, project_xyz, transform_xyz
 
 
@@ -38,12 +43,9 @@ def _splat_targets(depth, T_new_from_old, K):
     return jnp.where(keep, row * W + col, n).reshape(n), z.reshape(n)
 
 
-def _zbuffer_batched(depth: jax.Array, T_new_from_old: jax.Array, K: jax.Array):
-    """(B, H, W) depth, (B, 4, 4), (B, 3, 3) -> per-pixel winning source index (B, H*W), n at
-    holes, and the winning depth (B, H*W), inf at holes. One flat scatter over the batch."""
-    B, H, W = depth.shape
-    n = H * W
-    target, z = jax.vmap(_splat_targets)(depth, T_new_from_old, K)
+def _zbuffer_xla(target: jax.Array, z: jax.Array):
+    """(B, n) targets (n = dropped) and depths -> winning source (n at holes), depth (inf)."""
+    B, n = target.shape
     offset = (jnp.arange(B, dtype=jnp.int32) * n)[:, None]
     flat_target = jnp.where(target < n, target + offset, B * n).reshape(B * n)
     z = z.reshape(B * n)
@@ -58,23 +60,47 @@ def _zbuffer_batched(depth: jax.Array, T_new_from_old: jax.Array, K: jax.Array):
     return source.reshape(B, n), zbuf.reshape(B, n)
 
 
-@custom_batching.custom_vmap
-def _zbuffer(depth, T_new_from_old, K):
-    source, zbuf = _zbuffer_batched(depth[None], T_new_from_old[None], K[None])
-    return source[0], zbuf[0]
+def _zbuffer_batched(
+    depth: jax.Array, T_new_from_old: jax.Array, K: jax.Array, use_kernels: bool = False
+):
+    """(B, H, W) depth, (B, 4, 4), (B, 3, 3) -> per-pixel winning source index (B, H*W), n at
+    holes, and the winning depth (B, H*W), inf at holes. One flat scatter over the batch, or on
+    CPU one C++ loop (``hrjax.kernels``) when ``use_kernels``."""
+    target, z = jax.vmap(_splat_targets)(depth, T_new_from_old, K)
+    if not use_kernels:
+        return _zbuffer_xla(target, z)
+    return jax.lax.platform_dependent(
+        target, z, cpu=kernels.ops.zbuffer, default=_zbuffer_xla
+    )
 
 
-@_zbuffer.def_vmap
-def _zbuffer_vmap(axis_size, in_batched, depth, T_new_from_old, K):
-    args = [
-        x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
-        for x, batched in zip((depth, T_new_from_old, K), in_batched)
-    ]
-    return _zbuffer_batched(*args), (True, True)
+@functools.cache
+def _zbuffer_fn(use_kernels: bool):
+    """The per-example z-buffer, batched under ``jax.vmap`` as one flat call (``custom_vmap``)."""
+
+    @custom_batching.custom_vmap
+    def zbuffer(depth, T_new_from_old, K):
+        source, zbuf = _zbuffer_batched(depth[None], T_new_from_old[None], K[None], use_kernels)
+        return source[0], zbuf[0]
+
+    @zbuffer.def_vmap
+    def zbuffer_vmap(axis_size, in_batched, depth, T_new_from_old, K):
+        args = [
+            x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            for x, batched in zip((depth, T_new_from_old, K), in_batched)
+        ]
+        return _zbuffer_batched(*args, use_kernels), (True, True)
+
+    return zbuffer
 
 
 def forward_warp(
-    image: ArrayLike, depth: ArrayLike, T_new_from_old: ArrayLike, K: ArrayLike
+    image: ArrayLike,
+    depth: ArrayLike,
+    T_new_from_old: ArrayLike,
+    K: ArrayLike,
+    *,
+    implementation: str | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Render (H, W, C) ``image`` with (H, W) ``depth`` from a camera moved by ``T_new_from_old``.
 
@@ -83,6 +109,8 @@ def forward_warp(
     smallest source index (row-major), so the result is deterministic. Points with
     z <= MIN_DEPTH or landing outside the image are dropped, never clamped onto the border.
     Gradients flow to ``image`` only (the z-buffer is piecewise constant in depth and pose).
+    ``implementation``: None, "xla" or "cpu_kernels" (the z-buffer as a C++ loop on CPU), see
+    ``hrjax.kernels``; all give the same result.
 
     Returns:
       image: (H, W, C) splatted colours, 0 at holes.
@@ -95,7 +123,8 @@ def forward_warp(
     depth = jax.lax.stop_gradient(jnp.asarray(depth, image.dtype))
     T = jax.lax.stop_gradient(jnp.asarray(T_new_from_old, image.dtype))
     K = jax.lax.stop_gradient(jnp.asarray(K, image.dtype))
-    source, zbuf = _zbuffer(depth, T, K)
+    use_kernels = kernels.use_cpu_kernels(implementation, depth.dtype)
+    source, zbuf = _zbuffer_fn(use_kernels)(depth, T, K)
     hit = source < n
     colours = image.reshape(n, C)[jnp.minimum(source, n - 1)]
     out_image = jnp.where(hit[:, None], colours, 0.0).reshape(H, W, C)

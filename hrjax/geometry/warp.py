@@ -6,14 +6,20 @@ training never differentiates, included) and route the coordinate gradient throu
 weights. The custom rule computes the coordinate cotangent directly from the four gathered
 neighbours and gives each sampled image its own scatter-add, which XLA drops under ``jit`` when
 that image's gradient is not used. Values and gradients are those of plain autodiff (tested).
+
+On CPU the sampler and its two backward parts run as C++ kernels (``hrjax.kernels``) unless
+``implementation="xla"``: XLA's CPU gathers and scatters cost about 1 ns per element.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from hrjax import kernels
 from hrjax.geometry.camera import MIN_DEPTH, backproject_xyz, project_xyz, transform_xyz
 
 # Slack (pixels) of the validity test at the image border: float32 round-off of the
@@ -74,18 +80,6 @@ def _sample_many_impl(images, u, v):
     return outputs, (du, dv, starts, in_support, windows)
 
 
-@jax.custom_vjp
-def _sample_many(images: tuple, u: jax.Array, v: jax.Array) -> tuple:
-    """Bilinearly sample each (H, W, C_i) image of ``images`` at pixel coordinates ``u``, ``v``."""
-    return _sample_many_impl(images, u, v)[0]
-
-
-def _sample_many_fwd(images, u, v):
-    # The images are the residuals: re-gathering the windows in the backward pass is cheaper
-    # than writing four neighbours per pixel to memory and reading them back.
-    return _sample_many(images, u, v), (images, u, v)
-
-
 def _channel_sum(x: jax.Array) -> jax.Array:
     # Written out: XLA's CPU backend reduces small minor axes slowly.
     total = x[..., 0]
@@ -94,8 +88,7 @@ def _channel_sum(x: jax.Array) -> jax.Array:
     return total
 
 
-def _sample_many_bwd(residuals, cotangents):
-    images, u, v = residuals
+def _sample_backward_xla(images, u, v, cotangents):
     _, (du, dv, starts, in_support, windows) = _sample_many_impl(images, u, v)
     a = du[..., None]
     b = dv[..., None]
@@ -120,20 +113,73 @@ def _sample_many_bwd(residuals, cotangents):
     return tuple(g_images), g_u, g_v
 
 
+def _sample_forward_kernels(images, u, v):
+    flat_u, flat_v = u.reshape(-1), v.reshape(-1)
+    samples = kernels.ops.bilinear_forward(images, flat_u, flat_v)
+    return tuple(s.reshape(u.shape + im.shape[-1:]) for s, im in zip(samples, images))
+
+
+def _sample_backward_kernels(images, u, v, cotangents):
+    flat_u, flat_v = u.reshape(-1), v.reshape(-1)
+    cotangents = [ct.reshape(-1, im.shape[-1]) for ct, im in zip(cotangents, images)]
+    g_u, g_v = kernels.ops.bilinear_backward_coords(images, flat_u, flat_v, cotangents)
+    # A separate call per image: XLA drops it when that image's gradient is unused.
+    g_images = tuple(
+        kernels.ops.bilinear_backward_image(flat_u, flat_v, ct, im.shape)
+        for ct, im in zip(cotangents, images)
+    )
+    return g_images, g_u.reshape(u.shape), g_v.reshape(v.shape)
+
+
+def _sample_forward(use_kernels, images, u, v):
+    xla = lambda images, u, v: _sample_many_impl(images, u, v)[0]  # noqa: E731
+    if not use_kernels:
+        return xla(images, u, v)
+    return jax.lax.platform_dependent(images, u, v, cpu=_sample_forward_kernels, default=xla)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _sample_many(use_kernels: bool, images: tuple, u: jax.Array, v: jax.Array) -> tuple:
+    """Bilinearly sample each (H, W, C_i) image of ``images`` at pixel coordinates ``u``, ``v``.
+
+    ``use_kernels``: call the C++ kernels when this lowers for CPU (``hrjax.kernels``).
+    """
+    return _sample_forward(use_kernels, images, u, v)
+
+
+def _sample_many_fwd(use_kernels, images, u, v):
+    # The images are the residuals: re-gathering the windows in the backward pass is cheaper
+    # than writing four neighbours per pixel to memory and reading them back.
+    return _sample_forward(use_kernels, images, u, v), (images, u, v)
+
+
+def _sample_many_bwd(use_kernels, residuals, cotangents):
+    images, u, v = residuals
+    if not use_kernels:
+        return _sample_backward_xla(images, u, v, cotangents)
+    return jax.lax.platform_dependent(
+        images, u, v, cotangents, cpu=_sample_backward_kernels, default=_sample_backward_xla
+    )
+
+
 _sample_many.defvjp(_sample_many_fwd, _sample_many_bwd)
 
 
-def bilinear_sample(image: ArrayLike, coords: ArrayLike) -> jax.Array:
+def bilinear_sample(
+    image: ArrayLike, coords: ArrayLike, *, implementation: str | None = None
+) -> jax.Array:
     """Sample (H, W, C) ``image`` at (..., 2) pixel coordinates (u, v); zeros outside.
 
     Each of the four neighbours outside the image contributes zero (``grid_sample`` with
     ``padding_mode='zeros'``), so the result fades to zero across the border pixel.
     Differentiable in the image and the coordinates (piecewise linear: the coordinate
     derivative at an integer coordinate is the one-sided one from the right).
+    ``implementation``: None, "xla" or "cpu_kernels", see ``hrjax.kernels``.
     """
     image = jnp.asarray(image)
     coords = jnp.asarray(coords, dtype=image.dtype)
-    return _sample_many((image,), coords[..., 0], coords[..., 1])[0]
+    use_kernels = kernels.use_cpu_kernels(implementation, image.dtype)
+    return _sample_many(use_kernels, (image,), coords[..., 0], coords[..., 1])[0]
 
 
 def inverse_warp(
@@ -142,6 +188,8 @@ def inverse_warp(
     T_ref_from_tgt: ArrayLike,
     K: ArrayLike,
     ref_depth: ArrayLike | None = None,
+    *,
+    implementation: str | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array | None]:
     """Synthesise the target view from the reference image.
 
@@ -151,6 +199,8 @@ def inverse_warp(
       T_ref_from_tgt: (4, 4) maps target camera points to reference camera points.
       K: (3, 3) intrinsics shared by both views.
       ref_depth: optional (H, W) depth of the reference view, sampled like the image.
+      implementation: None (C++ kernels on CPU when they build), "xla" (pure JAX) or
+        "cpu_kernels"; see ``hrjax.kernels``. All give the same values and gradients.
 
     Returns:
       image: (H, W, C) the reference image sampled at the projected target pixels (pixel
@@ -174,9 +224,10 @@ def inverse_warp(
         & (u >= -tol) & (u <= W - 1 + tol) & (v >= -tol) & (v <= H - 1 + tol)
     )
     valid = valid.astype(ref_image.dtype)
+    use_kernels = kernels.use_cpu_kernels(implementation, ref_image.dtype)
     if ref_depth is None:
-        (image,) = _sample_many((ref_image,), u, v)
+        (image,) = _sample_many(use_kernels, (ref_image,), u, v)
         return image, valid, projected_depth, None
     ref_depth = jnp.asarray(ref_depth, ref_image.dtype)
-    image, sampled = _sample_many((ref_image, ref_depth[..., None]), u, v)
+    image, sampled = _sample_many(use_kernels, (ref_image, ref_depth[..., None]), u, v)
     return image, valid, projected_depth, sampled[..., 0]

@@ -1,0 +1,125 @@
+"""Compile ``warp_kernels.cc`` once per machine and register its handlers with XLA's FFI.
+
+The shared library is built with the system's C++ compiler against the FFI headers of the
+installed jaxlib (so it always matches the running XLA) and cached under
+``$HRJAX_CACHE_DIR`` (default ``$XDG_CACHE_HOME/hrjax`` or ``~/.cache/hrjax``), keyed by the
+source, the jaxlib version, the compiler and its flags. Concurrent processes (pytest-xdist
+workers, one process per host) take a file lock, so one of them compiles and the others load.
+
+Nothing here is required: without a compiler, or with ``HRJAX_CPU_KERNELS=0``, ``load()``
+returns None and the warps run their pure-JAX implementation on CPU as on other platforms.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import fcntl
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import jax
+import jaxlib
+
+SOURCE = Path(__file__).with_name("warp_kernels.cc")
+CXXFLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
+# Handler symbols in the library; each is registered under the same name.
+TARGETS = tuple(
+    f"hrjax_{op}_{dtype}"
+    for op in ("bilinear_forward", "bilinear_backward_coords", "bilinear_backward_image", "zbuffer")
+    for dtype in ("f32", "f64")
+)
+ENV_SWITCH = "HRJAX_CPU_KERNELS"
+
+log = logging.getLogger(__name__)
+
+
+class KernelBuildError(RuntimeError):
+    """The C++ kernels could not be compiled or loaded."""
+
+
+def enabled_by_env() -> bool:
+    """False when ``HRJAX_CPU_KERNELS=0`` asks for the pure-JAX warps on CPU too."""
+    return os.environ.get(ENV_SWITCH, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def cache_dir() -> Path:
+    if os.environ.get("HRJAX_CACHE_DIR"):
+        return Path(os.environ["HRJAX_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "hrjax"
+
+
+def compiler() -> str | None:
+    """The C++ compiler: ``$CXX``, else the first of c++, g++, clang++ on PATH."""
+    if os.environ.get("CXX"):
+        return os.environ["CXX"]
+    return next((c for c in ("c++", "g++", "clang++") if shutil.which(c)), None)
+
+
+def _library_path(cxx: str) -> Path:
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False)
+    key = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), jaxlib.__version__.encode(), cxx.encode(),
+                 version.stdout.encode(), " ".join(CXXFLAGS).encode()):
+        key.update(part)
+        key.update(b"\0")
+    return cache_dir() / f"warp_kernels-{key.hexdigest()[:16]}.so"
+
+
+def build(cxx: str | None = None) -> Path:
+    """Compile the kernels unless a matching library is cached; returns its path."""
+    cxx = cxx or compiler()
+    if cxx is None:
+        raise KernelBuildError("no C++ compiler found (set CXX, or install g++)")
+    path = _library_path(cxx)
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():  # another process built it while this one waited
+            return path
+        log.info("compiling the CPU warp kernels into %s (once per machine)", path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".so.tmp")
+        os.close(fd)
+        cmd = [cxx, *CXXFLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
+        result = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if result.returncode != 0:
+            os.unlink(tmp)
+            tail = "\n".join(result.stderr.strip().splitlines()[-15:])
+            raise KernelBuildError(f"{' '.join(cmd)} failed ({result.returncode}):\n{tail}")
+        os.replace(tmp, path)
+    return path
+
+
+@functools.cache
+def load() -> ctypes.CDLL | None:
+    """Build (if needed), load and register the kernels once per process; None if unavailable.
+
+    A failed build warns once with the compiler's message and leaves the pure-JAX warps in use.
+    """
+    if not enabled_by_env():
+        return None
+    try:
+        lib = ctypes.CDLL(str(build()))
+        for name in TARGETS:
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+    except (KernelBuildError, OSError, AttributeError) as error:
+        warnings.warn(
+            f"hrjax: CPU warp kernels unavailable, using the pure-JAX warps on CPU ({error})",
+            RuntimeWarning, stacklevel=2,
+        )
+        return None
+    return lib
+
+
+def available() -> bool:
+    """Whether the CPU kernels are built and registered (builds them on the first call)."""
+    return load() is not None

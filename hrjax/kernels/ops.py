@@ -1,0 +1,70 @@
+"""The CPU kernels as JAX functions (``jax.ffi.ffi_call``); vmap adds leading batch dimensions.
+
+Shapes below are per example; under ``jax.vmap`` every operand gets the batch dimensions in
+front (``vmap_method="broadcast_all"``), which the kernels fold into one loop. Only float32
+and float64 are compiled (``supports``). None of these is differentiable by itself: the warps
+wrap them in their custom VJPs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import numpy as np
+
+_SUFFIX = {np.dtype(np.float32): "f32", np.dtype(np.float64): "f64"}
+
+
+def supports(dtype) -> bool:
+    return np.dtype(dtype) in _SUFFIX
+
+
+def _varying_axes(operands) -> tuple[str, ...]:
+    """The manual mesh axes (inside ``shard_map``) along which any operand varies."""
+    axes: set[str] = set()
+    for x in operands:
+        aval = jax.typeof(x)
+        manual = getattr(aval, "manual_axis_type", None)  # jax >= 0.9; earlier: aval.vma
+        axes |= set(manual.varying if manual is not None else getattr(aval, "vma", ()))
+    return tuple(sorted(axes))
+
+
+def _call(op: str, dtype, results, *operands):
+    outputs = jax.ffi.ffi_call(f"hrjax_{op}_{_SUFFIX[np.dtype(dtype)]}", results,
+                               vmap_method="broadcast_all")(*operands)
+    # ffi_call's results are typed as invariant across shard_map's axes; they vary like the
+    # operands (check_vma would otherwise reject them next to the pure-JAX branch).
+    axes = _varying_axes(operands)
+    if axes:
+        outputs = jax.tree.map(lambda y: jax.lax.pcast(y, axes, to="varying"), outputs)
+    return outputs
+
+
+def bilinear_forward(images: Sequence[jax.Array], u: jax.Array, v: jax.Array) -> tuple:
+    """Each (H, W, C_i) image sampled at (P,) pixel coordinates u, v -> (P, C_i); zero-padded."""
+    results = tuple(jax.ShapeDtypeStruct(u.shape + im.shape[-1:], im.dtype) for im in images)
+    return tuple(_call("bilinear_forward", u.dtype, results, u, v, *images))
+
+
+def bilinear_backward_coords(
+    images: Sequence[jax.Array], u: jax.Array, v: jax.Array, cotangents: Sequence[jax.Array]
+) -> tuple[jax.Array, jax.Array]:
+    """(P, C_i) cotangents of the samples -> (P,) cotangents of u and of v, summed over images."""
+    out = jax.ShapeDtypeStruct(u.shape, u.dtype)
+    return tuple(_call("bilinear_backward_coords", u.dtype, (out, out), u, v, *images, *cotangents))
+
+
+def bilinear_backward_image(
+    u: jax.Array, v: jax.Array, cotangent: jax.Array, image_shape: tuple[int, int, int]
+) -> jax.Array:
+    """(P, C) cotangent of the samples -> (H, W, C) cotangent of the sampled image."""
+    out = jax.ShapeDtypeStruct(tuple(image_shape), cotangent.dtype)
+    return _call("bilinear_backward_image", cotangent.dtype, out, u, v, cotangent)
+
+
+def zbuffer(target: jax.Array, z: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(n,) int32 target pixel per source pixel (n = dropped), (n,) depth -> per target pixel
+    the winning source index (n at holes) and its depth (inf at holes)."""
+    results = (jax.ShapeDtypeStruct(target.shape, np.int32), jax.ShapeDtypeStruct(z.shape, z.dtype))
+    return tuple(_call("zbuffer", z.dtype, results, target, z))
