@@ -8,8 +8,8 @@ smoothness, Adam), when torch is installed. The +aug rows add the 6-DoF pose aug
 (forward warp, hole filling, supervised pose loss), which has no torch counterpart: their
 reference column is empty.
 
-Timing: hrjax and torch steps interleaved (one of each per round), medians after warm-up, the
-first hrjax call (compile + run) reported separately. Peak memory (``--memory``): the high-water
+Timing: hrjax and torch steps interleaved (one of each per round; ``--separate``: each framework
+in its own block), medians after warm-up, the first hrjax call (compile + run) reported separately. Peak memory (``--memory``): the high-water
 mark of resident memory (VmHWM) of a fresh subprocess per configuration and framework (3 steps);
 not ``ru_maxrss``, which Linux carries over from the parent at fork and exec. Batch 4, random images.
 
@@ -33,8 +33,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from bench_networks import load_average, time_interleaved  # noqa: E402
-from common import Row, format_table, machine_summary, report  # noqa: E402
+from common import Row, format_table, machine_summary, report, time_fn  # noqa: E402
 
+from hrjax import xla_options  # noqa: E402
 from hrjax.config import load_config  # noqa: E402
 
 try:  # torch is optional
@@ -115,17 +116,25 @@ def row_name(num_pose_nets: int, augment: bool) -> str:
 
 
 def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats: int, min_time: float,
-            reference: bool = True):
-    """(Row, note): interleaved medians of the hrjax and torch steps (torch only with ``reference``)."""
+            reference: bool = True, separate: bool = False):
+    """(Row, note): interleaved medians of the hrjax and torch steps (torch only with ``reference``);
+    with ``separate``, all hrjax steps first and then all torch steps."""
     hr = HrjaxStep(num_pose_nets, augment, height, width)
     start = time.perf_counter()
     jax.block_until_ready(hr())
     first_s = time.perf_counter() - start
+    xla_options.release_host_heap()  # as the train loop does after its first step
     ref = TorchStep(num_pose_nets, height, width) if (torch is not None and reference and not augment) else None
     load_before = load_average()
     cpu_before = os.times()
     wall_before = time.perf_counter()
-    hr_ms, ref_ms = time_interleaved([hr, ref], warmup=1, repeats=repeats, min_time_s=min_time)
+    if separate:
+        hr_ms, ref_ms = (
+            time_fn(fn, warmup=1, repeats=repeats, min_time_s=min_time).median_ms if fn else math.nan
+            for fn in (hr, ref)
+        )
+    else:
+        hr_ms, ref_ms = time_interleaved([hr, ref], warmup=1, repeats=repeats, min_time_s=min_time)
     cpu = os.times()
     busy = (cpu.user - cpu_before.user + cpu.system - cpu_before.system) / (time.perf_counter() - wall_before)
     note = (
@@ -168,6 +177,7 @@ def _rss_worker(framework: str, num_pose_nets: str, augment: str, height: str, w
         # Compile first, so that the compiler's own peak and the step's are told apart.
         compiled = step.step.lower(step.state, step.batch).compile()
         out["maxrss_after_compile_gib"] = _peak_rss_gib()
+        xla_options.release_host_heap()  # as the train loop does after its first step
         analysis = compiled.memory_analysis()
         if analysis is not None:
             out["xla_temp_gib"] = analysis.temp_size_in_bytes / 2**30
@@ -198,6 +208,9 @@ def main(argv=None) -> int:
                         "loaded machine disturbs less, run under `taskset -c 0` with --torch-threads 1")
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the PyTorch step (e.g. on an accelerator, where it would run on the CPU)")
+    parser.add_argument("--separate", action="store_true",
+                        help="time each framework in its own block instead of interleaved (the "
+                        "alternating frameworks evict each other's caches)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="config overrides for the hrjax step, e.g. augment.filler=diffuse")
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
@@ -219,7 +232,8 @@ def main(argv=None) -> int:
             configs.append((int(m.lstrip("M")), aug == "aug", h, w))
     rows, notes = [], []
     for m, aug, h, w in configs:
-        row, note = measure(m, aug, h, w, args.repeats, args.min_time, reference=not args.no_reference)
+        row, note = measure(m, aug, h, w, args.repeats, args.min_time, reference=not args.no_reference,
+                            separate=args.separate)
         rows.append(row)
         notes.append(note)
         print(format_table([row]), "\n" + note, flush=True)

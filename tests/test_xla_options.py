@@ -85,3 +85,23 @@ def test_train_step_is_compiled_with_the_options(monkeypatch):
     make_global_step(lambda state, batch, key: (state, {}), mesh)
     assert calls == [expected]
     assert jax.default_backend() != "cpu" or expected
+
+
+def test_release_host_heap_returns_freed_memory():
+    """After freeing many small blocks (which glibc keeps), trimming lowers the resident size."""
+    import ctypes.util
+
+    if ctypes.util.find_library("c") is None or not xla_options.release_host_heap():
+        pytest.skip("no glibc malloc_trim here")
+
+    def rss_mib():
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024
+
+    blocks = [bytearray(4096) for _ in range(60_000)]  # ~250 MB in small blocks
+    keep = blocks[-1]
+    del blocks
+    before = rss_mib()
+    assert xla_options.release_host_heap()
+    assert rss_mib() < before - 50, "malloc_trim returned less than 50 MiB of ~250 MiB freed"
+    assert len(keep) == 4096

@@ -221,6 +221,7 @@ def train(
     """
     import jax
 
+    from hrjax import xla_options
     from hrjax.train import checkpoint as ckpt
     from hrjax.train import distributed as dist
     from hrjax.train.state import abstract_train_state, create_train_state, make_optimizer
@@ -285,6 +286,8 @@ def train(
                 while step < total and (deadline is None or time.perf_counter() < deadline):
                     state, metrics = global_step(state, dist.shard_batch(next(batches), mesh))
                     step += 1
+                    if step == start + 1:
+                        xla_options.release_host_heap()  # the compiler's freed memory
                     if bar is not None:
                         bar.update(1)
                     out_of_time = deadline is not None and time.perf_counter() >= deadline
