@@ -1,9 +1,10 @@
 """Compile ``warp_kernels.cc`` once per machine and register its handlers with XLA's FFI.
 
 The shared library is built with the system's C++ compiler against the FFI headers of the
-installed jaxlib (so it always matches the running XLA) and cached under
-``$HRJAX_CACHE_DIR`` (default ``$XDG_CACHE_HOME/hrjax`` or ``~/.cache/hrjax``), keyed by the
-source, the jaxlib version, the compiler and its flags. Concurrent processes (pytest-xdist
+installed jaxlib (so it always matches the running XLA) and cached under ``$HRJAX_CACHE_DIR``
+(default ``$XDG_CACHE_HOME/hrjax`` or ``~/.cache/hrjax``; a per-user folder in the temporary
+directory if that is not writable), keyed by the source, the jaxlib version, the compiler and
+its flags. Concurrent processes (pytest-xdist
 workers, one process per host) take a file lock, so one of them compiles and the others load.
 
 Nothing here is required: without a compiler, or with ``HRJAX_CPU_KERNELS=0``, ``load()``
@@ -63,6 +64,18 @@ def compiler() -> str | None:
     return next((c for c in ("c++", "g++", "clang++") if shutil.which(c)), None)
 
 
+def _writable_cache_dir() -> Path:
+    """``cache_dir()``, or a per-user folder in the temporary directory if that is not writable."""
+    for candidate in (cache_dir(), Path(tempfile.gettempdir()) / f"hrjax-{os.getuid()}"):
+        try:
+            candidate.mkdir(parents=True, exist_ok=True)
+            if os.access(candidate, os.W_OK):
+                return candidate
+        except OSError:
+            continue
+    raise KernelBuildError(f"no writable cache folder for the kernels ({cache_dir()})")
+
+
 def _library_path(cxx: str) -> Path:
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False)
     key = hashlib.sha256()
@@ -70,7 +83,7 @@ def _library_path(cxx: str) -> Path:
                  version.stdout.encode(), " ".join(CXXFLAGS).encode()):
         key.update(part)
         key.update(b"\0")
-    return cache_dir() / f"warp_kernels-{key.hexdigest()[:16]}.so"
+    return _writable_cache_dir() / f"warp_kernels-{key.hexdigest()[:16]}.so"
 
 
 def build(cxx: str | None = None) -> Path:
@@ -81,7 +94,6 @@ def build(cxx: str | None = None) -> Path:
     path = _library_path(cxx)
     if path.exists():
         return path
-    path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.exists():  # another process built it while this one waited
