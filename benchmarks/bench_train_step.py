@@ -9,9 +9,11 @@ smoothness, Adam), when torch is installed. The +aug rows add the 6-DoF pose aug
 reference column is empty.
 
 Timing: hrjax and torch steps interleaved (one of each per round; ``--separate``: each framework
-in its own block), medians after warm-up, the first hrjax call (compile + run) reported separately. Peak memory (``--memory``): the high-water
-mark of resident memory (VmHWM) of a fresh subprocess per configuration and framework (3 steps);
-not ``ru_maxrss``, which Linux carries over from the parent at fork and exec. Batch 4, random images.
+in its own block), medians after warm-up, the first hrjax call (compile + run) reported
+separately. Peak memory (``--memory``): the high-water mark of resident memory (VmHWM) of a fresh
+subprocess per configuration and framework (3 steps); not ``ru_maxrss``, which Linux carries
+over from the parent at fork and exec. Batch 4, random images. The compiler's freed heap is
+returned after the first step (``xla_options.release_host_heap``), as the train loop does.
 
     python benchmarks/bench_train_step.py [--quick] [--memory] [--scaling] [--json FILE]
 """

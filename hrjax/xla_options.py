@@ -10,6 +10,9 @@ rounding (they sum in another order).
 The options are passed per ``jax.jit`` (``compiler_options=``), not through the process-wide
 ``XLA_FLAGS``: nothing else in the process is affected, and a user who sets
 ``--xla_cpu_experimental_ynn_fusion_type`` in ``XLA_FLAGS`` keeps their own choice.
+
+``release_host_heap`` is the other host-side setting of how hrjax runs XLA on CPU: the heap the
+compiler freed goes back to the OS after the first (compiling) train step.
 """
 
 from __future__ import annotations
@@ -72,7 +75,8 @@ def release_host_heap() -> bool:
 
     Compiling a train step leaves a few hundred MB of the compiler's freed working memory in the
     process, which glibc keeps for reuse; the training loop calls this once after the first step
-    (the compiled one): peak resident memory of M = 1 at 128x416 went from 3.67 to 3.00 GiB.
+    (the compiled one): the peak resident memory of a fresh process running three steps of M = 1
+    at 128x416 went from 3.67 to 3.00 GiB.
     """
     trim = _malloc_trim()
     if trim is None:

@@ -110,7 +110,7 @@ def forward_warp(
     z <= MIN_DEPTH or landing outside the image are dropped, never clamped onto the border.
     Gradients flow to ``image`` only (the z-buffer is piecewise constant in depth and pose).
     ``implementation``: None, "xla" or "cpu_kernels" (the z-buffer as a C++ loop on CPU), see
-    ``hrjax.kernels``; all give the same result.
+    ``hrjax.kernels``; all pick the same winners.
 
     Returns:
       image: (H, W, C) splatted colours, 0 at holes.

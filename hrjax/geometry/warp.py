@@ -200,7 +200,7 @@ def inverse_warp(
       K: (3, 3) intrinsics shared by both views.
       ref_depth: optional (H, W) depth of the reference view, sampled like the image.
       implementation: None (C++ kernels on CPU when they build), "xla" (pure JAX) or
-        "cpu_kernels"; see ``hrjax.kernels``. All give the same values and gradients.
+        "cpu_kernels"; see ``hrjax.kernels``. Values and gradients agree to float rounding.
 
     Returns:
       image: (H, W, C) the reference image sampled at the projected target pixels (pixel

@@ -17,10 +17,10 @@ import ctypes
 import fcntl
 import functools
 import hashlib
-import logging
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -37,8 +37,6 @@ TARGETS = tuple(
     for dtype in ("f32", "f64")
 )
 ENV_SWITCH = "HRJAX_CPU_KERNELS"
-
-log = logging.getLogger(__name__)
 
 
 class KernelBuildError(RuntimeError):
@@ -98,7 +96,9 @@ def build(cxx: str | None = None) -> Path:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.exists():  # another process built it while this one waited
             return path
-        log.info("compiling the CPU warp kernels into %s (once per machine)", path)
+        # About 10 s, once per machine: say so, or the first warp looks hung.
+        print(f"hrjax: compiling the CPU warp kernels into {path} (once per machine)",
+              file=sys.stderr, flush=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".so.tmp")
         os.close(fd)
         cmd = [cxx, *CXXFLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
