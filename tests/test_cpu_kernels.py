@@ -19,25 +19,13 @@ from jax.test_util import check_grads
 
 from hrjax import kernels
 from hrjax.geometry import bilinear_sample, forward_warp, inverse_warp, pose_vec_to_mat
+from test_inverse_warp import np_bilinear
 
 pytestmark = pytest.mark.skipif(
     kernels.compiler() is None, reason="no C++ compiler: the kernels cannot be built"
 )
 
 K = np.array([[14.0, 0.0, 8.3], [0.0, 13.0, 5.7], [0.0, 0.0, 1.0]])
-
-
-def np_bilinear(image, u, v):
-    """Float64 bilinear sampling in pixel coordinates, each outside neighbour counting as zero."""
-    Hh, Ww, C = image.shape
-    u0, v0 = np.floor(u), np.floor(v)
-    out = np.zeros(u.shape + (C,))
-    for cv, wv in ((v0, 1 - (v - v0)), (v0 + 1, v - v0)):
-        for cu, wu in ((u0, 1 - (u - u0)), (u0 + 1, u - u0)):
-            inside = (cu >= 0) & (cu <= Ww - 1) & (cv >= 0) & (cv <= Hh - 1)
-            vals = image[np.clip(cv, 0, Hh - 1).astype(int), np.clip(cu, 0, Ww - 1).astype(int)]
-            out += np.where(inside, wu * wv, 0.0)[..., None] * vals
-    return out
 
 
 def coords_everywhere(rng, n, Hh, Ww):
