@@ -131,11 +131,16 @@ def _sample_backward_kernels(images, u, v, cotangents):
     return g_images, g_u.reshape(u.shape), g_v.reshape(v.shape)
 
 
+def _sample_forward_xla(images, u, v):
+    return _sample_many_impl(images, u, v)[0]
+
+
 def _sample_forward(use_kernels, images, u, v):
-    xla = lambda images, u, v: _sample_many_impl(images, u, v)[0]  # noqa: E731
     if not use_kernels:
-        return xla(images, u, v)
-    return jax.lax.platform_dependent(images, u, v, cpu=_sample_forward_kernels, default=xla)
+        return _sample_forward_xla(images, u, v)
+    return jax.lax.platform_dependent(
+        images, u, v, cpu=_sample_forward_kernels, default=_sample_forward_xla
+    )
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))

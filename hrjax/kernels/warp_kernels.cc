@@ -300,6 +300,21 @@ ffi::Error CheckImage(const char* op, const ffi::AnyBuffer& image, const Coords&
   return ffi::Error::Success();
 }
 
+// Image j of a multi-image call (CheckImage, and of the first image's H x W) and its per-sample
+// buffer (an output or a cotangent), which must be (..., P, C_j) of type D.
+template <ffi::DataType D>
+ffi::Error CheckImageAndSamples(const char* op, const ffi::AnyBuffer& image,
+                                const ffi::AnyBuffer& samples, const Coords& xy, size_t j,
+                                std::vector<ImageShape>& shapes) {
+  if (auto e = CheckImage<D>(op, image, xy, shapes[j]); !e.success()) return e;
+  if (shapes[j].H != shapes[0].H || shapes[j].W != shapes[0].W || samples.element_type() != D ||
+      samples.element_count() != static_cast<size_t>(xy.B * xy.P * shapes[j].C)) {
+    return ffi::Error::InvalidArgument(
+        std::string(op) + ": images differ in H x W, or a sample buffer is not (..., P, C)");
+  }
+  return ffi::Error::Success();
+}
+
 // ------------------------------------------------------------------- handlers
 
 // (u, v, image_1 .. image_n) -> (sample_1 .. sample_n): every image sampled at (u, v).
@@ -323,10 +338,8 @@ ffi::Error BilinearForward(ffi::ThreadPool pool, ffi::Buffer<D> u, ffi::Buffer<D
     if (!image.has_value() || !sample.has_value()) {
       return ffi::Error::InvalidArgument("bilinear_forward: bad image or output buffer");
     }
-    if (auto e = CheckImage<D>(op, *image, xy, shapes[j]); !e.success()) return e;
-    if (shapes[j].H != shapes[0].H || shapes[j].W != shapes[0].W ||
-        (*sample)->element_count() != static_cast<size_t>(xy.B * xy.P * shapes[j].C)) {
-      return ffi::Error::InvalidArgument("bilinear_forward: images or outputs differ in shape");
+    if (auto e = CheckImageAndSamples<D>(op, *image, **sample, xy, j, shapes); !e.success()) {
+      return e;
     }
     in[j] = image->typed_data<T>();
     out[j] = (*sample)->template typed_data<T>();
@@ -372,11 +385,8 @@ ffi::Error BilinearBackwardCoords(ffi::ThreadPool pool, ffi::Buffer<D> u, ffi::B
     if (!image.has_value() || !cotangent.has_value()) {
       return ffi::Error::InvalidArgument("bilinear_backward_coords: bad image or cotangent");
     }
-    if (auto e = CheckImage<D>(op, *image, xy, shapes[j]); !e.success()) return e;
-    if (shapes[j].H != shapes[0].H || shapes[j].W != shapes[0].W ||
-        cotangent->element_type() != D ||
-        cotangent->element_count() != static_cast<size_t>(xy.B * xy.P * shapes[j].C)) {
-      return ffi::Error::InvalidArgument("bilinear_backward_coords: cotangent is not (..., P, C)");
+    if (auto e = CheckImageAndSamples<D>(op, *image, *cotangent, xy, j, shapes); !e.success()) {
+      return e;
     }
     in[j] = image->typed_data<T>();
     ct[j] = cotangent->typed_data<T>();
