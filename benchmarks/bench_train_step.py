@@ -80,12 +80,16 @@ class HrjaxStep:
     """The production step on one device, state donated; ``__call__`` runs one step."""
 
     def __init__(self, num_pose_nets: int, augment: bool, height: int, width: int, *, donate: bool = True):
+        from hrjax.train.distributed import replicate
         from hrjax.train.state import DATA_AXIS, create_train_state
         from hrjax.train.step import make_global_step, make_train_step
 
         config = make_config(num_pose_nets, augment, height, width)
-        graphdef, self.state = create_train_state(config)
+        graphdef, state = create_train_state(config)
         mesh = jax.make_mesh((1,), (DATA_AXIS,), devices=jax.devices()[:1])
+        # Placed as the train loop places it; a state on the default device would compile the
+        # step a second time on the second call, when the returned (replicated) state comes in.
+        self.state = replicate(jax.device_get(state), mesh)
         self.step = make_global_step(make_train_step(config, graphdef), mesh, donate=donate)
         from jax.sharding import NamedSharding, PartitionSpec
 

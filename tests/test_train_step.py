@@ -135,7 +135,14 @@ def test_step_decay_schedule():
     assert got == pytest.approx([1e-4] * 3 + [5e-5] * 3 + [2.5e-5] * 2, rel=1e-6)
 
 
-def test_global_step_compiles_once_and_draws_a_key_per_step():
+def explicit_mesh1() -> Mesh:
+    """``jax.make_mesh``'s kind of mesh: axes typed Explicit (``Mesh``'s default is Auto)."""
+    return jax.make_mesh((1,), ("data",), axis_types=(jax.sharding.AxisType.Explicit,),
+                         devices=jax.devices()[:1])
+
+
+@pytest.mark.parametrize("make_mesh", [mesh1, explicit_mesh1])
+def test_global_step_compiles_once_and_draws_a_key_per_step(make_mesh):
     traces = []
     graphdef, state = create_train_state(CONFIG, model=TinyNet())
     body = make_train_step(CONFIG, graphdef, loss_fn=tiny_loss)
@@ -144,14 +151,28 @@ def test_global_step_compiles_once_and_draws_a_key_per_step():
         traces.append(1)
         return body(state, batch, key)
 
-    mesh = mesh1()
+    compiles = []
+
+    def on_event(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    mesh = make_mesh()
     global_step = make_global_step(counted, mesh)
     state = jax.device_put(state, NamedSharding(mesh, P()))
+    batches = [jax.device_put(batch_of(i), NamedSharding(mesh, P("data"))) for i in range(3)]
     seen = set()
-    for i in range(3):
+    for batch in batches:
         seen.add(tuple(np.asarray(jax.random.key_data(step_key(state))).tolist()))
-        state, metrics = global_step(state, jax.device_put(batch_of(i), NamedSharding(mesh, P("data"))))
+        jax.monitoring.register_event_duration_secs_listener(on_event)
+        try:
+            state, metrics = jax.block_until_ready(global_step(state, batch))
+        finally:
+            jax.monitoring.unregister_event_duration_listener(on_event)
+    # One trace is not enough: a returned state sharded unlike the one passed in traces once
+    # but compiles again on the second step.
     assert len(traces) == 1 and int(state.step) == 3
+    assert len(compiles) == 1
     assert len(seen) == 3  # fold_in(base key, step): a new key every step
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -70,9 +71,42 @@ def decoder_conv(
     )
 
 
-def batch_norm(num_features: int, *, bn_axis_name: str | None, rngs: nnx.Rngs) -> nnx.BatchNorm:
+@functools.partial(jax.checkpoint, static_argnums=(5,))
+def _normalize(x, mean, var, scale, bias, epsilon: float) -> jax.Array:
+    # flax's arithmetic, in its order. Rematerialised: the backward pass recomputes x - mean
+    # from x (which the variance's gradient keeps anyway) inside its own fusions instead of
+    # holding a second activation-sized copy; at M = 1, 128x416 that lowered XLA's
+    # temporary memory from 1.42 to 1.26 GiB.
+    y = x - mean
+    multiplier = jax.lax.rsqrt(var + epsilon) * scale
+    return y * multiplier + bias
+
+
+class BatchNorm(nnx.BatchNorm):
+    """``nnx.BatchNorm`` over the last axis with the same variables, values and statistics,
+    whose normalisation keeps only its input for the backward pass (``_normalize``)."""
+
+    def __call__(self, x: ArrayLike, use_running_average: bool | None = None) -> jax.Array:
+        x = jnp.asarray(x)
+        if use_running_average is None:
+            use_running_average = self.use_running_average
+        if use_running_average:
+            mean, var = self.mean[...], self.var[...]
+        else:
+            axes = tuple(range(x.ndim - 1))
+            mean, mean_sq = x.mean(axes), jax.lax.square(x).mean(axes)
+            if self.axis_name is not None:  # one collective for both, as flax does
+                mean, mean_sq = jax.lax.pmean(jnp.stack([mean, mean_sq]), self.axis_name)
+            var = jnp.maximum(0.0, mean_sq - jax.lax.square(mean))
+            momentum = self.momentum
+            self.mean[...] = jax.lax.stop_gradient(momentum * self.mean[...] + (1 - momentum) * mean)
+            self.var[...] = jax.lax.stop_gradient(momentum * self.var[...] + (1 - momentum) * var)
+        return _normalize(x, mean, var, self.scale[...], self.bias[...], self.epsilon)
+
+
+def batch_norm(num_features: int, *, bn_axis_name: str | None, rngs: nnx.Rngs) -> BatchNorm:
     """BatchNorm with torch's constants; statistics synchronised over ``bn_axis_name`` if given."""
-    return nnx.BatchNorm(
+    return BatchNorm(
         num_features,
         momentum=BN_MOMENTUM,
         epsilon=BN_EPSILON,

@@ -122,17 +122,27 @@ def make_train_step(
         if not stats_synced:  # per-device statistics: keep their average
             batch_stats = lax.pmean(batch_stats, axis_name)
 
-        # A non-finite loss or gradient discards the whole update (NaNs in the discarded branch
-        # of jnp.where do not propagate).
+        # A non-finite loss or gradient discards the whole update.
         ok = jnp.isfinite(loss) & _all_finite(grads)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        new_params = optax.apply_updates(state.params, updates)
+
+        def update(params, opt_state, grads, batch_stats):
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            return optax.apply_updates(params, updates), opt_state, batch_stats
+
+        def keep(params, opt_state, grads, batch_stats):
+            return params, opt_state, state.batch_stats
+
+        # A cond, not a select of new and old: with the old values still read after the
+        # donated buffers are updated in place, XLA copied the optimiser state (205 MiB at
+        # M = 1) at the start of the step and held it through the peak.
+        params, opt_state, batch_stats = lax.cond(
+            ok, update, keep, state.params, state.opt_state, grads, batch_stats)
         skipped = state.skipped + jnp.where(ok, 0, 1).astype(state.skipped.dtype)
         new_state = state.replace(
             step=state.step + 1,
-            params=_select(ok, new_params, state.params),
-            batch_stats=_select(ok, batch_stats, state.batch_stats),
-            opt_state=_select(ok, opt_state, state.opt_state),
+            params=params,
+            batch_stats=batch_stats,
+            opt_state=opt_state,
             skipped=skipped,
         )
         metrics = {
