@@ -13,7 +13,8 @@ in its own block), medians after warm-up, the first hrjax call (compile + run) r
 separately. Peak memory (``--memory``): the high-water mark of resident memory (VmHWM) of a fresh
 subprocess per configuration and framework (3 steps); not ``ru_maxrss``, which Linux carries
 over from the parent at fork and exec. Batch 4, random images. The compiler's freed heap is
-returned after the first step (``xla_options.release_host_heap``), as the train loop does.
+returned after compiling, before the first step (``xla_options.release_host_heap``), as the
+train loop does.
 
     python benchmarks/bench_train_step.py [--quick] [--memory] [--scaling] [--json FILE]
 """
@@ -127,9 +128,10 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
     with ``separate``, all hrjax steps first and then all torch steps."""
     hr = HrjaxStep(num_pose_nets, augment, height, width)
     start = time.perf_counter()
+    hr.step.lower(hr.state, hr.batch).compile()  # the calls reuse it
+    xla_options.release_host_heap()  # as the train loop does before its first step
     jax.block_until_ready(hr())
     first_s = time.perf_counter() - start
-    xla_options.release_host_heap()  # as the train loop does after its first step
     ref = TorchStep(num_pose_nets, height, width) if (torch is not None and reference and not augment) else None
     load_before = load_average()
     cpu_before = os.times()
@@ -183,7 +185,7 @@ def _rss_worker(framework: str, num_pose_nets: str, augment: str, height: str, w
         # Compile first, so that the compiler's own peak and the step's are told apart.
         compiled = step.step.lower(step.state, step.batch).compile()
         out["maxrss_after_compile_gib"] = _peak_rss_gib()
-        xla_options.release_host_heap()  # as the train loop does after its first step
+        xla_options.release_host_heap()  # as the train loop does before its first step
         analysis = compiled.memory_analysis()
         if analysis is not None:
             out["xla_temp_gib"] = analysis.temp_size_in_bytes / 2**30

@@ -12,7 +12,7 @@ The options are passed per ``jax.jit`` (``compiler_options=``), not through the 
 ``--xla_cpu_experimental_ynn_fusion_type`` in ``XLA_FLAGS`` keeps their own choice.
 
 ``release_host_heap`` is the other host-side setting of how hrjax runs XLA on CPU: the heap the
-compiler freed goes back to the OS after the first (compiling) train step.
+compiler freed goes back to the OS after the train step is compiled, before it first runs.
 """
 
 from __future__ import annotations
@@ -74,9 +74,10 @@ def release_host_heap() -> bool:
     """Hand the C heap's free pages back to the OS (glibc ``malloc_trim``); False elsewhere.
 
     Compiling a train step leaves a few hundred MB of the compiler's freed working memory in the
-    process, which glibc keeps for reuse; the training loop calls this once after the first step
-    (the compiled one): the peak resident memory of a fresh process running three steps of M = 1
-    at 128x416 went from 3.67 to 3.00 GiB.
+    process, which glibc keeps for reuse. The training loop compiles its step ahead and calls
+    this before the first step runs: the peak resident memory of a fresh process running three
+    steps of M = 1 at 128x416 is 2.74 GiB that way, against 3.25 GiB when the first step
+    compiles and runs before the trim.
     """
     trim = _malloc_trim()
     if trim is None:

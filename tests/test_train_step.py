@@ -4,6 +4,7 @@ non-finite losses and gradients, the optimiser and its schedule, one compilation
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -174,6 +175,27 @@ def test_global_step_compiles_once_and_draws_a_key_per_step(make_mesh):
     assert len(traces) == 1 and int(state.step) == 3
     assert len(compiles) == 1
     assert len(seen) == 3  # fold_in(base key, step): a new key every step
+
+
+def test_train_loop_compiles_the_step_once_before_the_first_step(tmp_path):
+    """The loop compiles ahead (to return the compiler's heap before step 1); the steps reuse it."""
+    from hrjax.config import TrainConfig
+    from hrjax.train.loop import train
+
+    config = Config(train=TrainConfig(batch_size=4, num_steps=3, log_every=1, checkpoint_every=1000))
+    compiled = []
+
+    def on_event(event, duration, fun_name=None, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(fun_name)
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    try:
+        train(config, tmp_path, loss_fn=tiny_loss, model_fn=TinyNet, source=RandomPairs(), progress=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)
+    assert sum("global_step" in str(name) for name in compiled) == 1, compiled
+    assert [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
 
 
 def test_step_key_is_a_function_of_rng_and_step():

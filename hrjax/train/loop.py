@@ -216,7 +216,7 @@ def train(
       loss_fn, optimizer, model_fn, source: replace the objective, Adam, the HRModel built from
         ``config.model`` and the pair source of ``config.data`` (tests use small stand-ins).
       progress: show a tqdm bar (loss, steps per second) on stderr.
-      max_seconds: a time budget for the steps (the first step's compilation included): training
+      max_seconds: a time budget for the steps (the step's compilation included): training
         stops after the step that exceeds it and checkpoints as at any exit.
     """
     import jax
@@ -271,6 +271,13 @@ def train(
                               position=position, num_threads=config.data.num_threads,
                               flip=config.data.flip)
             )
+            # Compile before the first step and return the compiler's freed heap to the OS
+            # before that step runs, so the first step's peak is the step's own and not the
+            # compiler's leftovers plus the step's.
+            deadline = None if max_seconds is None else time.perf_counter() + max_seconds
+            pending = [dist.shard_batch(next(batches), mesh)]
+            global_step.lower(state, pending[0]).compile()  # the call below reuses it
+            xla_options.release_host_heap()
             bar = None
             if progress and jax.process_index() == 0:
                 from tqdm import tqdm
@@ -282,12 +289,10 @@ def train(
             finished = False
             try:
                 tick, tick_step = time.perf_counter(), step
-                deadline = None if max_seconds is None else tick + max_seconds
                 while step < total and (deadline is None or time.perf_counter() < deadline):
-                    state, metrics = global_step(state, dist.shard_batch(next(batches), mesh))
+                    batch = pending.pop() if pending else dist.shard_batch(next(batches), mesh)
+                    state, metrics = global_step(state, batch)
                     step += 1
-                    if step == start + 1:
-                        xla_options.release_host_heap()  # the compiler's freed memory
                     if bar is not None:
                         bar.update(1)
                     out_of_time = deadline is not None and time.perf_counter() >= deadline
