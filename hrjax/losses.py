@@ -6,12 +6,14 @@ docstring says so; ``pair_losses`` is per example (vmap it over the batch).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from hrjax import kernels
 from hrjax.errors import HrjaxError
 from hrjax.geometry import inverse_warp
 
@@ -59,16 +61,63 @@ def ssim_dissimilarity(a: ArrayLike, b: ArrayLike) -> jax.Array:
     return jnp.clip(0.5 * (1.0 - ssim(a, b)), 0.0, 1.0)
 
 
-def photometric_error(a: ArrayLike, b: ArrayLike, l1_weight: float = 0.15) -> jax.Array:
-    """sigma(a, b) of DESIGN 2.2: (..., H, W, C) x2 -> (..., H, W).
-
-    ``l1_weight * mean_c |a - b| + (1 - l1_weight) * mean_c (1 - SSIM(a, b)) / 2``.
-    """
-    a = jnp.asarray(a)
-    b = jnp.asarray(b, a.dtype)
+def _photometric_error_xla(a: jax.Array, b: jax.Array, l1_weight: float) -> jax.Array:
     l1 = jnp.mean(jnp.abs(a - b), axis=-1)
     structure = jnp.mean(ssim_dissimilarity(a, b), axis=-1)
     return l1_weight * l1 + (1.0 - l1_weight) * structure
+
+
+def _photometric_error_cpu(a, b, l1_weight):
+    return kernels.ops.photometric_error(a, b, l1_weight)
+
+
+def _photometric_error_grads_cpu(a, b, cotangent, l1_weight):
+    return kernels.ops.photometric_error_grads(a, b, cotangent, l1_weight)
+
+
+def _photometric_error_grads_xla(a, b, cotangent, l1_weight):
+    return jax.vjp(lambda a, b: _photometric_error_xla(a, b, l1_weight), a, b)[1](cotangent)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _photometric_error_kernels(a: jax.Array, b: jax.Array, l1_weight: float) -> jax.Array:
+    """The C++ kernels where this lowers for CPU, the pure-JAX error elsewhere."""
+    return jax.lax.platform_dependent(
+        a, b, cpu=functools.partial(_photometric_error_cpu, l1_weight=l1_weight),
+        default=functools.partial(_photometric_error_xla, l1_weight=l1_weight))
+
+
+def _photometric_error_kernels_fwd(a, b, l1_weight):
+    return _photometric_error_kernels(a, b, l1_weight), (a, b)
+
+
+def _photometric_error_kernels_bwd(l1_weight, residuals, cotangent):
+    a, b = residuals
+    return jax.lax.platform_dependent(
+        a, b, cotangent, cpu=functools.partial(_photometric_error_grads_cpu, l1_weight=l1_weight),
+        default=functools.partial(_photometric_error_grads_xla, l1_weight=l1_weight))
+
+
+_photometric_error_kernels.defvjp(_photometric_error_kernels_fwd, _photometric_error_kernels_bwd)
+
+
+def photometric_error(
+    a: ArrayLike, b: ArrayLike, l1_weight: float = 0.15, *, implementation: str | None = None
+) -> jax.Array:
+    """sigma(a, b) of DESIGN 2.2: (..., H, W, C) x2 -> (..., H, W).
+
+    ``l1_weight * mean_c |a - b| + (1 - l1_weight) * mean_c (1 - SSIM(a, b)) / 2``.
+    ``implementation`` as for the warps (``hrjax.kernels``): on CPU the error and its gradients
+    are C++ loops by default (XLA materialised the box statistics image-sized many times over);
+    values and gradients agree to float rounding.
+    """
+    a = jnp.asarray(a)
+    b = jnp.asarray(b, a.dtype)
+    if kernels.use_cpu_kernels(implementation, a.dtype) and min(a.shape[-3:-1]) >= 2:
+        shape = jnp.broadcast_shapes(a.shape, b.shape)
+        a, b = jnp.broadcast_to(a, shape), jnp.broadcast_to(b, shape)
+        return _photometric_error_kernels(a, b, float(l1_weight))
+    return _photometric_error_xla(a, b, l1_weight)
 
 
 def depth_inconsistency(projected: ArrayLike, sampled: ArrayLike) -> jax.Array:

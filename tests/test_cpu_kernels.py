@@ -200,4 +200,4 @@ def test_build_is_cached():
     first = kernels.build()
     mtime = os.stat(first).st_mtime_ns
     assert kernels.build() == first and os.stat(first).st_mtime_ns == mtime
-    assert first.name.startswith("warp_kernels-") and first.suffix == ".so"
+    assert first.name.startswith("hrjax_kernels-") and first.suffix == ".so"

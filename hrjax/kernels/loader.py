@@ -1,4 +1,4 @@
-"""Compile ``warp_kernels.cc`` once per machine and register its handlers with XLA's FFI.
+"""Compile the C++ kernels once per machine and register their handlers with XLA's FFI.
 
 The shared library is built with the system's C++ compiler against the FFI headers of the
 installed jaxlib (so it always matches the running XLA) and cached under ``$HRJAX_CACHE_DIR``
@@ -28,12 +28,15 @@ from pathlib import Path
 import jax
 import jaxlib
 
-SOURCE = Path(__file__).with_name("warp_kernels.cc")
+_HERE = Path(__file__).parent
+SOURCES = (_HERE / "warp_kernels.cc", _HERE / "photometric_kernels.cc")
+HEADERS = (_HERE / "parallel_for.h",)
 CXXFLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
 # Handler symbols in the library; each is registered under the same name.
 TARGETS = tuple(
     f"hrjax_{op}_{dtype}"
-    for op in ("bilinear_forward", "bilinear_backward_coords", "bilinear_backward_image", "zbuffer")
+    for op in ("bilinear_forward", "bilinear_backward_coords", "bilinear_backward_image", "zbuffer",
+               "photometric_error", "photometric_error_grad")
     for dtype in ("f32", "f64")
 )
 ENV_SWITCH = "HRJAX_CPU_KERNELS"
@@ -77,11 +80,12 @@ def _writable_cache_dir() -> Path:
 def _library_path(cxx: str) -> Path:
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False)
     key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), jaxlib.__version__.encode(), cxx.encode(),
+    sources = [path.read_bytes() for path in (*SOURCES, *HEADERS)]
+    for part in (*sources, jaxlib.__version__.encode(), cxx.encode(),
                  version.stdout.encode(), " ".join(CXXFLAGS).encode()):
         key.update(part)
         key.update(b"\0")
-    return _writable_cache_dir() / f"warp_kernels-{key.hexdigest()[:16]}.so"
+    return _writable_cache_dir() / f"hrjax_kernels-{key.hexdigest()[:16]}.so"
 
 
 def build(cxx: str | None = None) -> Path:
@@ -97,11 +101,11 @@ def build(cxx: str | None = None) -> Path:
         if path.exists():  # another process built it while this one waited
             return path
         # About 10 s, once per machine: say so, or the first warp looks hung.
-        print(f"hrjax: compiling the CPU warp kernels into {path} (once per machine)",
+        print(f"hrjax: compiling the CPU kernels into {path} (once per machine)",
               file=sys.stderr, flush=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".so.tmp")
         os.close(fd)
-        cmd = [cxx, *CXXFLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
+        cmd = [cxx, *CXXFLAGS, f"-I{jax.ffi.include_dir()}", *map(str, SOURCES), "-o", tmp]
         result = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if result.returncode != 0:
             os.unlink(tmp)

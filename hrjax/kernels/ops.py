@@ -3,11 +3,12 @@
 Shapes below are per example; under ``jax.vmap`` every operand gets the batch dimensions in
 front (``vmap_method="broadcast_all"``), which the kernels fold into one loop. Only float32
 and float64 are compiled (``supports``). None of these is differentiable by itself: the warps
-wrap them in their custom VJPs.
+and the photometric error wrap them in their custom VJPs.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -30,9 +31,9 @@ def _varying_axes(operands) -> tuple[str, ...]:
     return tuple(sorted(axes))
 
 
-def _call(op: str, dtype, results, *operands):
+def _call(op: str, dtype, results, *operands, **attributes):
     outputs = jax.ffi.ffi_call(f"hrjax_{op}_{_SUFFIX[np.dtype(dtype)]}", results,
-                               vmap_method="broadcast_all")(*operands)
+                               vmap_method="broadcast_all")(*operands, **attributes)
     # ffi_call's results are typed as invariant across shard_map's axes; they vary like the
     # operands (check_vma would otherwise reject them next to the pure-JAX branch).
     axes = _varying_axes(operands)
@@ -68,3 +69,17 @@ def zbuffer(target: jax.Array, z: jax.Array) -> tuple[jax.Array, jax.Array]:
     the winning source index (n at holes) and its depth (inf at holes)."""
     results = (jax.ShapeDtypeStruct(target.shape, np.int32), jax.ShapeDtypeStruct(z.shape, z.dtype))
     return tuple(_call("zbuffer", z.dtype, results, target, z))
+
+
+def photometric_error(a: jax.Array, b: jax.Array, l1_weight: float) -> jax.Array:
+    """(H, W, C) x2 -> (H, W) ``losses.photometric_error`` (L1 and 3x3 SSIM, reflect padding)."""
+    out = jax.ShapeDtypeStruct(a.shape[:-1], a.dtype)
+    return _call("photometric_error", a.dtype, out, a, b, l1_weight=float(l1_weight))
+
+
+def photometric_error_grads(a: jax.Array, b: jax.Array, cotangent: jax.Array, l1_weight: float) -> tuple:
+    """(H, W) cotangent of ``photometric_error(a, b)`` -> the (H, W, C) cotangents of a and of b
+    (two calls, so that XLA drops the one that is not used)."""
+    out = jax.ShapeDtypeStruct(a.shape, a.dtype)
+    grad = functools.partial(_call, "photometric_error_grad", a.dtype, out, l1_weight=float(l1_weight))
+    return grad(a, b, cotangent, second=0), grad(b, a, cotangent, second=1)
