@@ -28,41 +28,61 @@ constexpr double kC2 = 0.03 * 0.03;
 
 int64_t Reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
 
-// The five box means (mu_a, mu_b, E[aa], E[bb], E[ab]) of one image at every pixel and channel,
-// laid out (5, H, W, C); separable: row sums of the padded rows, then sums of three rows.
+// Horizontal 3-sums along one source row, reflect-padded, of the five quantities a, b, aa, bb,
+// ab: out (5, W*C). The interior is one contiguous loop over x*C + c (vectorised).
 template <typename T>
-void BoxStatistics(const T* a, const T* b, int64_t H, int64_t W, int64_t C, std::vector<T>& rows,
-                   std::vector<T>& stats) {
-  const int64_t plane = H * W * C, row = W * C;
-  rows.assign(5 * (H + 2) * row, T(0));
-  for (int64_t py = 0; py < H + 2; ++py) {
-    const int64_t y = Reflect(py - 1, H);
-    for (int64_t x = 0; x < W; ++x) {
-      for (int64_t dx = -1; dx <= 1; ++dx) {
-        const int64_t src = (y * W + Reflect(x + dx, W)) * C;
-        for (int64_t c = 0; c < C; ++c) {
-          const T va = a[src + c], vb = b[src + c];
-          const int64_t dst = py * row + x * C + c;
-          const int64_t s = (H + 2) * row;
-          rows[dst] += va;
-          rows[s + dst] += vb;
-          rows[2 * s + dst] += va * va;
-          rows[3 * s + dst] += vb * vb;
-          rows[4 * s + dst] += va * vb;
-        }
-      }
+void RowSums(const T* a, const T* b, int64_t W, int64_t C, T* out) {
+  const int64_t n = W * C;
+  T *sa = out, *sb = out + n, *saa = out + 2 * n, *sbb = out + 3 * n, *sab = out + 4 * n;
+  for (int64_t i = C; i < n - C; ++i) {
+    const T a0 = a[i - C], a1 = a[i], a2 = a[i + C], b0 = b[i - C], b1 = b[i], b2 = b[i + C];
+    sa[i] = a0 + a1 + a2;
+    sb[i] = b0 + b1 + b2;
+    saa[i] = a0 * a0 + a1 * a1 + a2 * a2;
+    sbb[i] = b0 * b0 + b1 * b1 + b2 * b2;
+    sab[i] = a0 * b0 + a1 * b1 + a2 * b2;
+  }
+  for (const int64_t x : {int64_t{0}, W - 1}) {
+    const int64_t l = Reflect(x - 1, W) * C, m = x * C, r = Reflect(x + 1, W) * C;
+    for (int64_t c = 0; c < C; ++c) {
+      const T a0 = a[l + c], a1 = a[m + c], a2 = a[r + c];
+      const T b0 = b[l + c], b1 = b[m + c], b2 = b[r + c];
+      sa[m + c] = a0 + a1 + a2;
+      sb[m + c] = b0 + b1 + b2;
+      saa[m + c] = a0 * a0 + a1 * a1 + a2 * a2;
+      sbb[m + c] = b0 * b0 + b1 * b1 + b2 * b2;
+      sab[m + c] = a0 * b0 + a1 * b1 + a2 * b2;
     }
   }
-  stats.resize(5 * plane);
-  const T ninth = T(1) / T(9);
-  for (int64_t q = 0; q < 5; ++q) {
-    const T* r = rows.data() + q * (H + 2) * row;
-    T* out = stats.data() + q * plane;
-    for (int64_t y = 0; y < H; ++y)
-      for (int64_t i = 0; i < row; ++i)
-        out[y * row + i] = (r[y * row + i] + r[(y + 1) * row + i] + r[(y + 2) * row + i]) * ninth;
-  }
 }
+
+// The box means of one image row after row: Next(y) returns (5, W*C) statistics of output row
+// y (called for y = 0, 1, ...), keeping the row sums of three source rows.
+template <typename T>
+class RowStatistics {
+ public:
+  RowStatistics(const T* a, const T* b, int64_t H, int64_t W, int64_t C)
+      : a_(a), b_(b), H_(H), W_(W), C_(C), n_(W * C), ring_(3 * 5 * n_), stats_(5 * n_) {}
+
+  const T* Next(int64_t y) {
+    // Output row y reads source rows Reflect(y - 1), y, Reflect(y + 1): ring slots by source row.
+    for (int64_t dy = -1; dy <= 1; ++dy) {
+      const int64_t src = Reflect(y + dy, H_);
+      T* slot = ring_.data() + (y + dy + 3) % 3 * 5 * n_;
+      if (y == 0 || dy == 1) RowSums(a_ + src * n_, b_ + src * n_, W_, C_, slot);
+    }
+    const T ninth = T(1) / T(9);
+    const T *r0 = ring_.data() + (y + 2) % 3 * 5 * n_, *r1 = ring_.data() + (y + 3) % 3 * 5 * n_,
+            *r2 = ring_.data() + (y + 4) % 3 * 5 * n_;
+    for (int64_t i = 0; i < 5 * n_; ++i) stats_[i] = (r0[i] + r1[i] + r2[i]) * ninth;
+    return stats_.data();
+  }
+
+ private:
+  const T *a_, *b_;
+  int64_t H_, W_, C_, n_;
+  std::vector<T> ring_, stats_;
+};
 
 // SSIM's numerator and denominator factors at one pixel and channel.
 template <typename T>
@@ -119,17 +139,21 @@ ffi::Error PhotometricError(ffi::ThreadPool pool, ffi::Buffer<D> a, ffi::Buffer<
     const T* ai = a.typed_data() + i * plane;
     const T* bi = b.typed_data() + i * plane;
     T* out = error->typed_data() + i * pixels;
-    std::vector<T> rows, st;
-    BoxStatistics(ai, bi, s.H, s.W, s.C, rows, st);
-    for (int64_t p = 0; p < pixels; ++p) {
-      T l1 = 0, structure = 0;
-      for (int64_t c = 0; c < s.C; ++c) {
-        const int64_t k = p * s.C + c;
-        const Ssim<T> f(st[k], st[plane + k], st[2 * plane + k], st[3 * plane + k], st[4 * plane + k]);
-        l1 += std::abs(ai[k] - bi[k]);
-        structure += Dissimilarity(f.s);
+    RowStatistics<T> rows(ai, bi, s.H, s.W, s.C);
+    const int64_t n = s.W * s.C;
+    for (int64_t y = 0; y < s.H; ++y) {
+      const T* st = rows.Next(y);
+      const T *ar = ai + y * n, *br = bi + y * n;
+      for (int64_t x = 0; x < s.W; ++x) {
+        T l1 = 0, structure = 0;
+        for (int64_t c = 0; c < s.C; ++c) {
+          const int64_t k = x * s.C + c;
+          const Ssim<T> f(st[k], st[n + k], st[2 * n + k], st[3 * n + k], st[4 * n + k]);
+          l1 += std::abs(ar[k] - br[k]);
+          structure += Dissimilarity(f.s);
+        }
+        out[y * s.W + x] = w * (l1 * inv_c) + (T(1) - w) * (structure * inv_c);
       }
-      out[p] = w * (l1 * inv_c) + (T(1) - w) * (structure * inv_c);
     }
   });
   return ffi::Error::Success();
@@ -137,10 +161,10 @@ ffi::Error PhotometricError(ffi::ThreadPool pool, ffi::Buffer<D> a, ffi::Buffer<
 
 // The cotangent of a; b's is this with a and b swapped (the error is symmetric) and
 // `second` = 1, which only changes the L1 term's slope where a == b: JAX differentiates |a - b|
-// as 1 there for a and as -1 for b. Per pixel p and channel,
-// the cotangent of SSIM becomes coefficients of its three a-dependent box means (m_mu, m_aa,
-// m_ab); da(q) sums them over the windows that read q (the adjoint of the box filter and the
-// reflect padding): m_mu + 2 a(q) m_aa + b(q) m_ab, plus the L1 term's.
+// as 1 there for a and as -1 for b. Per pixel and channel the cotangent of SSIM becomes
+// coefficients of its three a-dependent box means (m_mu, m_aa, m_ab); da(q) sums them over the
+// windows that read q (the adjoint of the box filter and of the reflect padding) into
+// m_mu + 2 a(q) m_aa + b(q) m_ab, plus the L1 term's.
 template <ffi::DataType D>
 ffi::Error PhotometricErrorGrad(ffi::ThreadPool pool, ffi::Buffer<D> a, ffi::Buffer<D> b,
                                 ffi::Buffer<D> cotangent, ffi::ResultBuffer<D> grad,
@@ -157,58 +181,57 @@ ffi::Error PhotometricErrorGrad(ffi::ThreadPool pool, ffi::Buffer<D> a, ffi::Buf
     const T* bi = b.typed_data() + i * plane;
     const T* gi = cotangent.typed_data() + i * pixels;
     T* out = grad->typed_data() + i * plane;
-    std::vector<T> rows, st;
-    BoxStatistics(ai, bi, H, W, C, rows, st);
-    // Coefficients (3, H, W, C), already divided by 9 (the box mean).
-    std::vector<T> m(3 * plane);
+    RowStatistics<T> rows(ai, bi, H, W, C);
+    const int64_t n = W * C;
     const T ninth = T(1) / T(9);
-    for (int64_t p = 0; p < pixels; ++p) {
-      const T g = gi[p] * (T(1) - w) * inv_c;
-      for (int64_t c = 0; c < C; ++c) {
-        const int64_t k = p * C + c;
-        const T mu_a = st[k], mu_b = st[plane + k];
-        const Ssim<T> f(mu_a, mu_b, st[2 * plane + k], st[3 * plane + k], st[4 * plane + k]);
-        const T dissimilarity = T(0.5) * (T(1) - f.s);
-        const T gs = -T(0.5) * g * ClipSlope(dissimilarity) * ninth;  // d err / d SSIM, / 9
-        const T den = f.b1 * f.b2;
-        m[k] = gs * (T(2) * mu_b * (f.a2 - f.a1) - f.s * T(2) * mu_a * (f.b2 - f.b1)) / den;
-        m[plane + k] = gs * (-f.s * f.b1) / den;
-        m[2 * plane + k] = gs * (T(2) * f.a1) / den;
+    // acc (3, H, W*C): the coefficients of mu_a, E[aa], E[ab] summed over the windows reading
+    // each pixel; m and h one row of them before and after the horizontal adjoint.
+    std::vector<T> acc(3 * plane, T(0)), m(3 * n), h(3 * n);
+    for (int64_t y = 0; y < H; ++y) {
+      const T* st = rows.Next(y);
+      for (int64_t x = 0; x < W; ++x) {
+        const T g = gi[y * W + x] * (T(1) - w) * inv_c;
+        for (int64_t c = 0; c < C; ++c) {
+          const int64_t k = x * C + c;
+          const T mu_a = st[k], mu_b = st[n + k];
+          const Ssim<T> f(mu_a, mu_b, st[2 * n + k], st[3 * n + k], st[4 * n + k]);
+          const T gs = -T(0.5) * g * ClipSlope(T(0.5) * (T(1) - f.s)) * ninth / (f.b1 * f.b2);
+          m[k] = gs * (T(2) * mu_b * (f.a2 - f.a1) - f.s * T(2) * mu_a * (f.b2 - f.b1));
+          m[n + k] = gs * (-f.s * f.b1);
+          m[2 * n + k] = gs * (T(2) * f.a1);
+        }
       }
-    }
-    // Adjoint of "reflect-pad by 1, then 3x3 box sum": scatter each window's coefficient onto
-    // the padded grid, then fold the padded border back onto the rows and columns it mirrors.
-    std::vector<T> padded((H + 2) * (W + 2) * C), acc(3 * plane);
-    for (int64_t q = 0; q < 3; ++q) {
-      std::fill(padded.begin(), padded.end(), T(0));
-      const T* mq = m.data() + q * plane;
-      for (int64_t y = 0; y < H; ++y)
-        for (int64_t dy = 0; dy < 3; ++dy)
-          for (int64_t x = 0; x < W; ++x)
-            for (int64_t dx = 0; dx < 3; ++dx) {
-              T* dst = padded.data() + ((y + dy) * (W + 2) + x + dx) * C;
-              const T* src = mq + (y * W + x) * C;
-              for (int64_t c = 0; c < C; ++c) dst[c] += src[c];
-            }
-      T* aq = acc.data() + q * plane;
-      for (int64_t py = 0; py < H + 2; ++py) {
-        const int64_t y = Reflect(py - 1, H);
-        for (int64_t px = 0; px < W + 2; ++px) {
-          const int64_t x = Reflect(px - 1, W);
-          const T* src = padded.data() + (py * (W + 2) + px) * C;
-          T* dst = aq + (y * W + x) * C;
-          for (int64_t c = 0; c < C; ++c) dst[c] += src[c];
+      // Horizontal adjoint of the reflect-padded 3-sum: neighbours within the row, plus the
+      // mirrored reads of columns 1 and W - 2 by the windows at the two ends.
+      for (int64_t q = 0; q < 3; ++q) {
+        const T* mq = m.data() + q * n;
+        T* hq = h.data() + q * n;
+        for (int64_t j = 0; j < n; ++j) {
+          T sum = mq[j];
+          if (j >= C) sum += mq[j - C];
+          if (j + C < n) sum += mq[j + C];
+          hq[j] = sum;
+        }
+        for (int64_t c = 0; c < C; ++c) {
+          hq[1 * C + c] += mq[c];
+          hq[(W - 2) * C + c] += mq[(W - 1) * C + c];
+        }
+      }
+      // Vertical adjoint: this row's windows read source rows Reflect(y - 1), y, Reflect(y + 1).
+      for (int64_t dy = -1; dy <= 1; ++dy) {
+        const int64_t src = Reflect(y + dy, H);
+        for (int64_t q = 0; q < 3; ++q) {
+          T* dst = acc.data() + q * plane + src * n;
+          const T* hq = h.data() + q * n;
+          for (int64_t j = 0; j < n; ++j) dst[j] += hq[j];
         }
       }
     }
-    for (int64_t p = 0; p < pixels; ++p) {
-      const T g = gi[p] * w * inv_c;
-      for (int64_t c = 0; c < C; ++c) {
-        const int64_t k = p * C + c;
-        const T d = ai[k] - bi[k];
-        const T l1_slope = (second ? d > T(0) : d >= T(0)) ? T(1) : T(-1);
-        out[k] = g * l1_slope + acc[k] + T(2) * ai[k] * acc[plane + k] + bi[k] * acc[2 * plane + k];
-      }
+    for (int64_t k = 0; k < plane; ++k) {
+      const T g = gi[k / C] * w * inv_c;
+      const T d = ai[k] - bi[k];
+      const T l1_slope = (second ? d > T(0) : d >= T(0)) ? T(1) : T(-1);
+      out[k] = g * l1_slope + acc[k] + T(2) * ai[k] * acc[plane + k] + bi[k] * acc[2 * plane + k];
     }
   });
   return ffi::Error::Success();
