@@ -1,13 +1,15 @@
-"""Optional C++ kernels for the warps on CPU, called through XLA's FFI.
+"""Optional C++ kernels for the warps and the photometric error on CPU, through XLA's FFI.
 
-XLA's CPU backend executes gathers, scatters and scatter-mins element by element; the bilinear
-sampler, its gradients and the z-buffer are short loops in C++ instead
-(``warp_kernels.cc``, compiled on first use by ``loader.py``). The warps pick them with
-``jax.lax.platform_dependent``, so a jitted function still lowers to the pure-JAX version on
-GPU and TPU, and on CPU when the kernels cannot be built.
+XLA's CPU backend executes gathers, scatters and scatter-mins element by element, and
+materialises the SSIM's box statistics image-sized several times over; the bilinear sampler,
+its gradients, the z-buffer (``warp_kernels.cc``) and the photometric error with its gradients
+(``photometric_kernels.cc``) are short loops in C++ instead, compiled on first use by
+``loader.py``. Their callers pick them with ``jax.lax.platform_dependent``, so a jitted function
+still lowers to the pure-JAX version on GPU and TPU, and on CPU when the kernels cannot be built.
 
-``implementation`` arguments of the warps: None (the kernels on CPU when available), "xla"
-(pure JAX everywhere), "cpu_kernels" (the kernels on CPU, an error if they cannot be built).
+``implementation`` arguments of the warps and of ``losses.photometric_error``: None (the
+kernels on CPU when available), "xla" (pure JAX everywhere), "cpu_kernels" (the kernels on
+CPU, an error if they cannot be built).
 """
 
 from __future__ import annotations
