@@ -15,7 +15,8 @@ MODE "tiny": conv + BatchNorm stand-in with ``tiny_loss`` (random per-example we
   "sm4_sgd_nosync"  4 devices, per-device BatchNorm statistics (a control that must differ);
   "traces"          how often the per-shard body was traced for NUM_STEPS steps on 4 devices.
 MODE "objective": the HRModel (width 1/16, 2 PoseNets, 32x64) with hrjax.objective.total_loss,
-augmentation off (its poses are drawn per shard), "sm{1,2}_sgd".
+augmentation off (its poses are drawn per shard), "sm{1,2}_sgd", in float64: in float32 the two
+runs differ by reduction order alone by up to the float32 comparison's tolerance.
 """
 
 from __future__ import annotations
@@ -43,13 +44,13 @@ NUM_STEPS = 2
 BATCH = 4
 
 
-def make_batches(height: int, width: int, seed: int = 0):
+def make_batches(height: int, width: int, seed: int = 0, dtype=np.float32):
     rng = np.random.default_rng(seed)
-    K = np.array([[0.6 * width, 0, width / 2], [0, 0.6 * width, height / 2], [0, 0, 1]], np.float32)
+    K = np.array([[0.6 * width, 0, width / 2], [0, 0.6 * width, height / 2], [0, 0, 1]], dtype)
     for _ in range(NUM_STEPS):
         yield {
-            "target": rng.uniform(0, 1, (BATCH, height, width, 3)).astype(np.float32),
-            "reference": rng.uniform(0, 1, (BATCH, height, width, 3)).astype(np.float32),
+            "target": rng.uniform(0, 1, (BATCH, height, width, 3)).astype(dtype),
+            "reference": rng.uniform(0, 1, (BATCH, height, width, 3)).astype(dtype),
             "K": np.broadcast_to(K, (BATCH, 3, 3)).copy(),
         }
 
@@ -66,11 +67,20 @@ class Setup:
     model_fn: object
     height: int
     width: int
+    dtype: type = np.float32  # of the parameters, statistics, optimiser state and images
+
+
+def cast_state(state, dtype):
+    def cast(x):
+        return x.astype(dtype) if np.issubdtype(x.dtype, np.floating) else x
+
+    return jax.tree.map(cast, state)
 
 
 def run_shard_map(setup: Setup, optimizer, num_devices, record, name, counter=None):
     mesh = Mesh(np.array(jax.devices()[:num_devices]), ("data",))
     graphdef, state = create_train_state(setup.config, optimizer, model=setup.model_fn(setup.config))
+    state = cast_state(state, setup.dtype)
     body = make_train_step(setup.config, graphdef, loss_fn=setup.loss_fn, optimizer=optimizer)
     if counter is not None:
         inner = body
@@ -83,13 +93,14 @@ def run_shard_map(setup: Setup, optimizer, num_devices, record, name, counter=No
     state = jax.device_put(state, NamedSharding(mesh, P()))
     key = jax.device_put(jax.random.key_data(jax.random.key(7)), NamedSharding(mesh, P()))
     losses = []
-    for batch in make_batches(setup.height, setup.width):
+    for batch in make_batches(setup.height, setup.width, dtype=setup.dtype):
         state, metrics = step(state, jax.device_put(batch, NamedSharding(mesh, P("data"))), key)
         losses.append(float(metrics["loss"]))
     record[f"{name}_loss"] = np.array(losses)
     record[f"{name}_params"] = flat(state.params)
     record[f"{name}_stats"] = flat(state.batch_stats)
     record[f"{name}_opt"] = flat(state.opt_state)
+    record[f"{name}_param_dtype"] = np.array(str(jax.tree.leaves(state.params)[0].dtype))
 
 
 def run_pmap(setup: Setup, optimizer, num_devices, record, name):
@@ -148,7 +159,8 @@ def main(out_path: str, mode: str) -> None:
         def loss_fn(model, batch, key, step):
             return total_loss(model, batch, config, key, step)
 
-        setup = Setup(config, loss_fn, lambda c: build_model(c.model), 32, 64)
+        jax.config.update("jax_enable_x64", True)
+        setup = Setup(config, loss_fn, lambda c: build_model(c.model), 32, 64, np.float64)
         for n in (1, 2):
             run_shard_map(setup, sgd, n, record, f"sm{n}_sgd")
     np.savez(out_path, **record)

@@ -32,10 +32,10 @@ def run_worker(tmp_path: Path, mode: str) -> dict[str, np.ndarray]:
         return dict(data)
 
 
-def assert_same_run(result, name, reference):
+def assert_same_run(result, name, reference, rtol=RTOL, atol=ATOL):
     for part in ("loss", "params", "stats", "opt"):
         np.testing.assert_allclose(result[f"{name}_{part}"], result[f"{reference}_{part}"],
-                                   rtol=RTOL, atol=ATOL, err_msg=f"{name} vs {reference}: {part}")
+                                   rtol=rtol, atol=atol, err_msg=f"{name} vs {reference}: {part}")
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +124,9 @@ def test_distributed_initialisation_only_when_asked(monkeypatch):
 @pytest.mark.slow  # compiles the full objective twice (about two minutes on 2 busy cores)
 def test_objective_two_devices_reproduce_one(tmp_path):
     """The real loss (both directions, 2 levels, 4 scales, masks) and the HRModel's BatchNorms:
-    its batch means split evenly over shards, so 2 devices give the 1-device update."""
+    its batch means split evenly over shards, so 2 devices give the 1-device update. In float64
+    (the worker's objective mode), so that reduction order alone cannot reach the tolerance."""
     result = run_worker(tmp_path, "objective")
+    assert str(result["sm1_sgd_param_dtype"]) == str(result["sm2_sgd_param_dtype"]) == "float64"
     assert np.all(np.isfinite(result["sm1_sgd_loss"])) and result["sm1_sgd_loss"][0] != result["sm1_sgd_loss"][1]
-    assert_same_run(result, "sm2_sgd", "sm1_sgd")
+    assert_same_run(result, "sm2_sgd", "sm1_sgd", rtol=1e-10, atol=1e-12)

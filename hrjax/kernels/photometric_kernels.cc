@@ -2,9 +2,10 @@
 //
 // err = w * mean_c |a - b| + (1 - w) * mean_c clip((1 - SSIM(a, b)) / 2, 0, 1), SSIM with 3x3
 // box statistics over the reflect-padded images. XLA materialises the box statistics, their
-// padded stacks and their gradients image-sized several times over; these loops keep one image's
-// statistics in a scratch buffer. Derivatives follow JAX's conventions at the kinks (d|x|/dx = 1
-// at 0, half the gradient where the clip is exactly at a bound), so both paths agree to rounding.
+// padded stacks and their gradients image-sized several times over; these loops go row by row
+// and keep the box sums of three rows. Derivatives follow JAX's conventions at the kinks
+// (d|x|/dx = 1 at 0, half the gradient where the clip is exactly at a bound), so both paths
+// agree to rounding.
 //
 // Layouts: a, b (B, H, W, C) and the gradient (B, H, W, C); err and its cotangent (B, H, W).
 

@@ -69,10 +69,6 @@ def _global_norm(tree) -> jax.Array:
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
 
 
-def _select(ok: jax.Array, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
-
-
 def make_train_step(
     config: Config,
     graphdef: nnx.GraphDef,
