@@ -42,14 +42,12 @@ def _batch_norms(features: int, axis_name=None):
     ours = BatchNorm(features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, axis_name=axis_name, rngs=nnx.Rngs(0))
     theirs = nnx.BatchNorm(features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, axis_name=axis_name,
                            rngs=nnx.Rngs(0))
-    rng = np.random.default_rng(1)
     for bn in (ours, theirs):
-        rng_same = np.random.default_rng(1)
-        bn.scale[...] = jnp.asarray(rng_same.uniform(0.5, 2.0, features), jnp.float32)
-        bn.bias[...] = jnp.asarray(rng_same.standard_normal(features), jnp.float32)
-        bn.mean[...] = jnp.asarray(rng_same.standard_normal(features), jnp.float32)
-        bn.var[...] = jnp.asarray(rng_same.uniform(0.5, 2.0, features), jnp.float32)
-    del rng
+        rng = np.random.default_rng(1)  # the same values in both
+        bn.scale[...] = jnp.asarray(rng.uniform(0.5, 2.0, features), jnp.float32)
+        bn.bias[...] = jnp.asarray(rng.standard_normal(features), jnp.float32)
+        bn.mean[...] = jnp.asarray(rng.standard_normal(features), jnp.float32)
+        bn.var[...] = jnp.asarray(rng.uniform(0.5, 2.0, features), jnp.float32)
     return ours, theirs
 
 
@@ -62,13 +60,14 @@ def _apply(bn, x, train: bool):
     def run(state, x):
         def loss(x, state):
             model = nnx.merge(graphdef, state)
-            model.train() if train else model.eval()
+            model.train()
+            if not train:
+                model.eval()
             y = model(x)
             return jnp.sum(y * w), (y, nnx.state(model, nnx.BatchStat))
 
-        (_, (y, stats)), grads = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(x, state)
-        params = grads[1]
-        return y, grads[0], params, stats
+        (_, (y, stats)), (dx, dparams) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(x, state)
+        return y, dx, dparams, stats
 
     y, dx, dparams, stats = run(state, x)
     return y, dx, dparams["scale"][...], dparams["bias"][...], stats["mean"][...], stats["var"][...]
