@@ -29,31 +29,28 @@ constexpr double kC2 = 0.03 * 0.03;
 
 int64_t Reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
 
-// Horizontal 3-sums along one source row, reflect-padded, of the five quantities a, b, aa, bb,
-// ab: out (5, W*C). The interior is one contiguous loop over x*C + c (vectorised).
+// The five quantities a, b, aa, bb, ab summed over the elements l, m, r of a row, into the five
+// planes of `out` (n apart) at position m.
+template <typename T>
+inline __attribute__((always_inline)) void SumThree(const T* a, const T* b, int64_t l, int64_t m,
+                                                    int64_t r, int64_t n, T* out) {
+  const T a0 = a[l], a1 = a[m], a2 = a[r], b0 = b[l], b1 = b[m], b2 = b[r];
+  out[m] = a0 + a1 + a2;
+  out[n + m] = b0 + b1 + b2;
+  out[2 * n + m] = a0 * a0 + a1 * a1 + a2 * a2;
+  out[3 * n + m] = b0 * b0 + b1 * b1 + b2 * b2;
+  out[4 * n + m] = a0 * b0 + a1 * b1 + a2 * b2;
+}
+
+// Horizontal 3-sums along one source row, reflect-padded, of the five quantities: out (5, W*C).
+// The interior is one contiguous loop over x*C + c (vectorised).
 template <typename T>
 void RowSums(const T* a, const T* b, int64_t W, int64_t C, T* out) {
   const int64_t n = W * C;
-  T *sa = out, *sb = out + n, *saa = out + 2 * n, *sbb = out + 3 * n, *sab = out + 4 * n;
-  for (int64_t i = C; i < n - C; ++i) {
-    const T a0 = a[i - C], a1 = a[i], a2 = a[i + C], b0 = b[i - C], b1 = b[i], b2 = b[i + C];
-    sa[i] = a0 + a1 + a2;
-    sb[i] = b0 + b1 + b2;
-    saa[i] = a0 * a0 + a1 * a1 + a2 * a2;
-    sbb[i] = b0 * b0 + b1 * b1 + b2 * b2;
-    sab[i] = a0 * b0 + a1 * b1 + a2 * b2;
-  }
+  for (int64_t i = C; i < n - C; ++i) SumThree(a, b, i - C, i, i + C, n, out);
   for (const int64_t x : {int64_t{0}, W - 1}) {
     const int64_t l = Reflect(x - 1, W) * C, m = x * C, r = Reflect(x + 1, W) * C;
-    for (int64_t c = 0; c < C; ++c) {
-      const T a0 = a[l + c], a1 = a[m + c], a2 = a[r + c];
-      const T b0 = b[l + c], b1 = b[m + c], b2 = b[r + c];
-      sa[m + c] = a0 + a1 + a2;
-      sb[m + c] = b0 + b1 + b2;
-      saa[m + c] = a0 * a0 + a1 * a1 + a2 * a2;
-      sbb[m + c] = b0 * b0 + b1 * b1 + b2 * b2;
-      sab[m + c] = a0 * b0 + a1 * b1 + a2 * b2;
-    }
+    for (int64_t c = 0; c < C; ++c) SumThree(a, b, l + c, m + c, r + c, n, out);
   }
 }
 
