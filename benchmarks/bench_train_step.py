@@ -11,10 +11,12 @@ reference column is empty.
 Timing: hrjax and torch steps interleaved (one of each per round; ``--separate``: each framework
 in its own block), medians after warm-up, the first hrjax call (compile + run) reported
 separately. Peak memory (``--memory``): the high-water mark of resident memory (VmHWM) of a fresh
-subprocess per configuration and framework (3 steps); not ``ru_maxrss``, which Linux carries
-over from the parent at fork and exec. Batch 4, random images. The compiler's freed heap is
-returned after compiling, before the first step (``xla_options.release_host_heap``), as the
-train loop does.
+subprocess per configuration and framework that imports only that framework
+(``peak_memory_worker.py``; 3 steps); not ``ru_maxrss``, which Linux carries over from the
+parent at fork and exec. Batch 4, random images. The compiler's freed heap is returned after
+compiling, before the first step (``xla_options.release_host_heap``), as the train loop does;
+the memory worker also sets ``xla_options.map_large_allocations`` as the loop does, but the
+timed rows do not, since that setting would apply to the torch step in the same process too.
 
     python benchmarks/bench_train_step.py [--quick] [--memory] [--scaling] [--json FILE]
 """
@@ -25,13 +27,11 @@ import argparse
 import json
 import math
 import os
-import resource
 import subprocess
 import sys
 import time
 
 import jax
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -39,83 +39,12 @@ from bench_networks import load_average, time_interleaved  # noqa: E402
 from common import Row, format_table, machine_summary, report, time_fn  # noqa: E402
 
 from hrjax import xla_options  # noqa: E402
-from hrjax.config import load_config  # noqa: E402
+from train_steps import BATCH, EXTRA_OVERRIDES_ENV, HrjaxStep, TorchStep  # noqa: E402
 
 try:  # torch is optional
     import torch
-
-    import torch_reference
 except ImportError:  # pragma: no cover - depends on the machine
     torch = None
-    torch_reference = None
-
-BATCH = 4
-CONFIG = "paper_table3b_augmentation"  # the paper's networks; M and augmentation set per row
-EXTRA_OVERRIDES_ENV = "HRJAX_BENCH_SET"
-
-
-def make_batch(batch: int, height: int, width: int, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    K = np.array([[0.58 * width, 0, 0.5 * width], [0, 1.92 * height, 0.5 * height], [0, 0, 1]], np.float32)
-    return {
-        "target": rng.uniform(0, 1, (batch, height, width, 3)).astype(np.float32),
-        "reference": rng.uniform(0, 1, (batch, height, width, 3)).astype(np.float32),
-        "K": np.broadcast_to(K, (batch, 3, 3)).copy(),
-    }
-
-
-def make_config(num_pose_nets: int, augment: bool, height: int, width: int):
-    overrides = [
-        f"model.num_pose_nets={num_pose_nets}",
-        f"augment.enabled={str(augment).lower()}",
-        f"data.height={height}",
-        f"data.width={width}",
-        f"train.batch_size={BATCH}",
-    ]
-    # --set KEY=VALUE of the command line, through the environment so that the memory workers see it.
-    overrides += json.loads(os.environ.get(EXTRA_OVERRIDES_ENV, "[]"))
-    return load_config(CONFIG, overrides)
-
-
-class HrjaxStep:
-    """The production step on one device, state donated; ``__call__`` runs one step."""
-
-    def __init__(self, num_pose_nets: int, augment: bool, height: int, width: int, *, donate: bool = True):
-        from hrjax.train.distributed import replicate
-        from hrjax.train.state import DATA_AXIS, create_train_state
-        from hrjax.train.step import make_global_step, make_train_step
-
-        config = make_config(num_pose_nets, augment, height, width)
-        graphdef, state = create_train_state(config)
-        mesh = jax.make_mesh((1,), (DATA_AXIS,), devices=jax.devices()[:1])
-        # Placed as the train loop places it; a state on the default device would compile the
-        # step a second time on the second call, when the returned (replicated) state comes in.
-        self.state = replicate(jax.device_get(state), mesh)
-        self.step = make_global_step(make_train_step(config, graphdef), mesh, donate=donate)
-        from jax.sharding import NamedSharding, PartitionSpec
-
-        placement = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
-        self.batch = jax.device_put(make_batch(BATCH, height, width), placement)
-        self.num_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(self.state.params))
-
-    def __call__(self):
-        self.state, metrics = self.step(self.state, self.batch)
-        return metrics["loss"]
-
-
-class TorchStep:
-    def __init__(self, num_pose_nets: int, height: int, width: int):
-        self.step = torch_reference.TrainStep(num_pose_nets)
-        batch = make_batch(BATCH, height, width)
-        self.inputs = (
-            torch.from_numpy(batch["target"].transpose(0, 3, 1, 2).copy()),
-            torch.from_numpy(batch["reference"].transpose(0, 3, 1, 2).copy()),
-            torch.from_numpy(batch["K"]),
-        )
-        self.num_params = self.step.num_params
-
-    def __call__(self):
-        return self.step(*self.inputs)
 
 
 def row_name(num_pose_nets: int, augment: bool) -> str:
@@ -156,53 +85,18 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
     return row, note
 
 
-def _peak_rss_gib() -> float:
-    """This process's resident-memory high-water mark (VmHWM), GiB; ru_maxrss where /proc is absent."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 2**20
-    except OSError:  # pragma: no cover - not Linux
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-
-
 def peak_rss(framework: str, num_pose_nets: int, augment: bool, height: int, width: int) -> dict:
-    """Peak resident memory (VmHWM, GiB) of a fresh process that builds the step and runs 3 steps
-    (``maxrss_gib``); for JAX also the peak right after compiling and XLA's temp/argument sizes."""
-    cmd = [sys.executable, os.path.abspath(__file__), "--_rss-worker", framework, str(num_pose_nets),
-           str(int(augment)), str(height), str(width)]
+    """Peak resident memory (VmHWM, GiB) of a fresh process that loads only ``framework``, builds
+    the step and runs 3 steps (``maxrss_gib``); for JAX also the peak right after compiling and
+    XLA's temp/argument sizes (``peak_memory_worker.py``)."""
+    worker = os.path.join(os.path.dirname(os.path.abspath(__file__)), "peak_memory_worker.py")
+    cmd = [sys.executable, worker, framework, str(num_pose_nets), str(int(augment)), str(height),
+           str(width)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
-def _rss_worker(framework: str, num_pose_nets: str, augment: str, height: str, width: str) -> int:
-    m, aug, h, w = int(num_pose_nets), bool(int(augment)), int(height), int(width)
-    out = {}
-    if framework == "jax":
-        step = HrjaxStep(m, aug, h, w)
-        # Compile first, so that the compiler's own peak and the step's are told apart.
-        compiled = step.step.lower(step.state, step.batch).compile()
-        out["maxrss_after_compile_gib"] = _peak_rss_gib()
-        xla_options.release_host_heap()  # as the train loop does before its first step
-        analysis = compiled.memory_analysis()
-        if analysis is not None:
-            out["xla_temp_gib"] = analysis.temp_size_in_bytes / 2**30
-            out["xla_argument_gib"] = analysis.argument_size_in_bytes / 2**30
-        step.step = compiled
-    else:
-        step = TorchStep(m, h, w)
-    for _ in range(3):
-        jax.block_until_ready(step())
-    out["maxrss_gib"] = _peak_rss_gib()
-    print(json.dumps(out))
-    return 0
-
-
 def main(argv=None) -> int:
-    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--_rss-worker":
-        return _rss_worker(*sys.argv[2:7])
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="+", default=["128x416"], help="HxW (add 256x832 for the paper size)")
     parser.add_argument("--rows", nargs="+", default=["M1", "M2", "M2+aug"], help="M1, M2, M2+aug, ...")

@@ -16,6 +16,7 @@ from jax.typing import ArrayLike
 from hrjax import kernels
 from hrjax.errors import HrjaxError
 from hrjax.geometry import inverse_warp
+from hrjax.jax_util import jax_values
 
 # SSIM stabilisers for images in [0, 1] (Wang et al. 2004 with L = 1; Monodepth2, SC-SfMLearner).
 SSIM_C1 = 0.01**2
@@ -116,7 +117,7 @@ def photometric_error(
     if kernels.use_cpu_kernels(implementation, a.dtype) and min(a.shape[-3:-1]) >= 2:
         shape = jnp.broadcast_shapes(a.shape, b.shape)
         a, b = jnp.broadcast_to(a, shape), jnp.broadcast_to(b, shape)
-        return _photometric_error_kernels(a, b, float(l1_weight))
+        return _photometric_error_kernels(*jax_values(a, b), float(l1_weight))
     return _photometric_error_xla(a, b, l1_weight)
 
 

@@ -11,8 +11,9 @@ The options are passed per ``jax.jit`` (``compiler_options=``), not through the 
 ``XLA_FLAGS``: nothing else in the process is affected, and a user who sets
 ``--xla_cpu_experimental_ynn_fusion_type`` in ``XLA_FLAGS`` keeps their own choice.
 
-``release_host_heap`` is the other host-side setting of how hrjax runs XLA on CPU: the heap the
-compiler freed goes back to the OS after the train step is compiled, before it first runs.
+``release_host_heap`` and ``map_large_allocations`` are the other host-side settings of how
+hrjax runs XLA on CPU: the heap the compiler freed goes back to the OS after the train step is
+compiled, before it first runs, and large blocks are returned to the OS as soon as they are freed.
 """
 
 from __future__ import annotations
@@ -62,11 +63,12 @@ def jit(fun: Callable, *, platform: str | None = None, **jit_kwargs) -> Callable
 
 
 @functools.cache
-def _malloc_trim() -> Callable[[int], int] | None:
+def _glibc() -> ctypes.CDLL | None:
     name = ctypes.util.find_library("c")
     try:
-        return ctypes.CDLL(name).malloc_trim if name else None
-    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to trim
+        lib = ctypes.CDLL(name) if name else None
+        return lib if lib is not None and hasattr(lib, "malloc_trim") and hasattr(lib, "mallopt") else None
+    except OSError:  # not glibc (musl, macOS): nothing to tune
         return None
 
 
@@ -79,8 +81,29 @@ def release_host_heap() -> bool:
     steps of M = 1 at 128x416 is 2.74 GiB that way, against 3.25 GiB when the first step
     compiles and runs before the trim.
     """
-    trim = _malloc_trim()
-    if trim is None:
+    libc = _glibc()
+    if libc is None:
         return False
-    trim(0)
+    libc.malloc_trim(0)
     return True
+
+
+# glibc's M_MMAP_THRESHOLD (malloc.h) and the value the training loop sets.
+_M_MMAP_THRESHOLD = -3
+MMAP_THRESHOLD_BYTES = 1 << 20
+
+
+def map_large_allocations(threshold: int = MMAP_THRESHOLD_BYTES) -> bool:
+    """Have glibc map every allocation of ``threshold`` bytes or more on its own and unmap it
+    when freed (``mallopt(M_MMAP_THRESHOLD)``, process-wide); False where that is not glibc.
+
+    By default glibc raises this threshold to the largest block freed so far (up to 32 MiB), so
+    the blocks that each train step allocates and frees stay in the heap, and resident memory
+    creeps up from step to step. The training loop sets 1 MiB before compiling its step: for
+    M = 1 at 128x416, resident memory between steps stays at 1.96 GiB instead of growing from
+    2.21 to 2.35 GiB over three steps, and the peak is 2.28 instead of 2.35 GiB.
+    """
+    libc = _glibc()
+    if libc is None:
+        return False
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, int(threshold)))

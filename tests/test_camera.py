@@ -9,7 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hrjax.geometry import MIN_DEPTH, backproject, pixel_grid, project, scale_intrinsics, transform_points
+from hrjax.geometry import (
+    MIN_DEPTH,
+    backproject,
+    pixel_grid,
+    project,
+    reproject,
+    scale_intrinsics,
+    transform_points,
+)
 
 
 K_SKEW = np.array([[50.0, 0.7, 20.3], [0.0, 45.0, 11.6], [0.0, 0.0, 1.0]])
@@ -129,3 +137,27 @@ def test_scale_intrinsics_matches_cv2_resize(size, new_size, interpolation, tol)
     # Monodepth2's c' = c * s would be off by (s - 1) / 2 pixels.
     naive_u = K[0, 0] * W2 / W * point[0] + K[0, 2] * W2 / W
     assert abs(naive_u - cu) > abs(u2 - cu) + 0.05
+
+
+@pytest.mark.parametrize("implementation", ["xla", None])
+def test_reproject_matches_numpy(implementation):
+    """u, v, z of every pixel seen from a moved camera, against float64 NumPy (None: the C++
+    kernel on CPU when it builds)."""
+    rng = np.random.default_rng(5)
+    depth = rng.uniform(1, 10, (6, 9))
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.05, -0.1, 0.02]))[0]
+    T[:3, 3] = [0.3, -0.2, 0.5]
+    u, v, z = jax.jit(lambda d, t, k: reproject(d, t, k, implementation=implementation))(
+        *(x.astype(np.float32) for x in (depth, T, K_SKEW))
+    )
+    points = np_backproject(depth, K_SKEW) @ T[:3, :3].T + T[:3, 3]
+    hom = points @ K_SKEW.T
+    np.testing.assert_allclose(u, hom[..., 0] / hom[..., 2], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(v, hom[..., 1] / hom[..., 2], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(z, points[..., 2], rtol=1e-5)
+
+
+def test_reproject_names_the_expected_shapes():
+    with pytest.raises(ValueError, match=r"depth \(H, W\), T_b_from_a \(4, 4\) and K \(3, 3\)"):
+        reproject(np.ones((2, 4, 5)), np.eye(4), np.eye(3))

@@ -18,7 +18,7 @@ import pytest
 from jax.test_util import check_grads
 
 from hrjax import kernels
-from hrjax.geometry import bilinear_sample, forward_warp, inverse_warp, pose_vec_to_mat
+from hrjax.geometry import MIN_DEPTH, bilinear_sample, forward_warp, inverse_warp, pose_vec_to_mat, reproject
 from test_inverse_warp import np_bilinear
 
 pytestmark = pytest.mark.skipif(
@@ -110,6 +110,54 @@ def test_inverse_warp_nested_vmap_values_and_gradients_agree(dtype):
             np.testing.assert_allclose(a, b, rtol=tol["rtol"], atol=tol["atol"] * float(np.abs(a).max()))
 
 
+def reprojection_inputs(dtype):
+    """Depths, poses and skewed intrinsics for a (2, 3) batch; the first example has the
+    identity pose and depths exactly at, below and above MIN_DEPTH (the kink of the projection)."""
+    rng = np.random.default_rng(6)
+    depth = rng.uniform(0.5, 8.0, (6, 7, 9))
+    depth[0, 0, :4] = [MIN_DEPTH, 0.5 * MIN_DEPTH, 0.0, -1.0]
+    pose = np.concatenate([rng.normal(0, 0.1, (6, 3)), rng.normal(0, 0.5, (6, 3))], 1)
+    T = np.array(jax.vmap(pose_vec_to_mat)(jnp.asarray(pose)), np.float64)
+    T[0] = np.eye(4)
+    Ks = np.broadcast_to(K, (6, 3, 3)).copy()
+    Ks[:, 0, 1] = rng.normal(0, 0.5, 6)  # skew
+    return tuple(jnp.asarray(x.reshape((2, 3) + x.shape[1:]), dtype) for x in (depth, T, Ks))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_reproject_values_and_gradients_agree(dtype):
+    """The reprojection kernel and its VJP give the pure-JAX values and the cotangents of depth,
+    every entry of T and of K, under nested vmaps, at the MIN_DEPTH kink included."""
+    with jax.enable_x64(dtype == np.float64):
+        depth, T, Ks = reprojection_inputs(dtype)
+        rng = np.random.default_rng(7)
+        cts = [jnp.asarray(rng.normal(size=depth.shape), dtype) for _ in range(3)]
+
+        def run(impl):
+            f = jax.vmap(jax.vmap(lambda d, t, k: reproject(d, t, k, implementation=impl)))
+            outs, vjp = jax.vjp(f, depth, T, Ks)
+            return outs, vjp(tuple(cts))
+
+        run_x, run_k = jax.jit(lambda: run("xla")), jax.jit(lambda: run("cpu_kernels"))
+        (out_x, grads_x), (out_k, grads_k) = run_x(), run_k()
+        tol = dict(rtol=2e-5, atol=2e-5) if dtype == np.float32 else dict(rtol=1e-12, atol=1e-12)
+        for a, b in zip(out_x, out_k):
+            np.testing.assert_allclose(a, b, rtol=tol["rtol"], atol=tol["atol"] * float(np.abs(a).max()))
+        for a, b in zip(grads_x, grads_k):
+            assert b.dtype == dtype
+            np.testing.assert_allclose(a, b, rtol=tol["rtol"], atol=tol["atol"] * float(np.abs(a).max()))
+        # The kink is exercised: z exactly MIN_DEPTH (JAX gives half the slope there) and below.
+        z = np.asarray(out_x[2])
+        assert np.any(z == dtype(MIN_DEPTH)) and np.any((z < MIN_DEPTH) & (z > 0))
+
+
+def test_check_grads_of_the_reprojection_kernel_float64():
+    with jax.enable_x64(True):
+        depth, T, Ks = reprojection_inputs(np.float64)
+        f = jax.jit(lambda d, t, k: reproject(d, t, k, implementation="cpu_kernels"))
+        check_grads(f, (depth[1, 2], T[1, 2], Ks[1, 2]), order=1, modes=("rev",), eps=1e-6)
+
+
 def test_check_grads_of_the_kernels_float64():
     """Finite differences through the kernel path (coordinates away from integers)."""
     with jax.enable_x64(True):
@@ -167,11 +215,12 @@ def test_dispatch_in_the_compiled_program():
     default = _compiled_text(grad_depths(None), args[1], args[4])
     assert "hrjax_bilinear_forward_f32" in default
     assert "hrjax_bilinear_backward_coords_f32" in default
+    assert "hrjax_reproject_f32" in default and "hrjax_reproject_grad_f32" in default
     # The reference image is data: its gradient kernel is dropped, the depth's is kept.
     assert default.count("hrjax_bilinear_backward_image_f32") == 1
     assert "hrjax_" not in _compiled_text(grad_depths("xla"), args[1], args[4])
     splat = _compiled_text(lambda i, d: forward_warp(i, d, args[2], args[3]), args[0], args[1])
-    assert "hrjax_zbuffer_f32" in splat
+    assert "hrjax_splat_zbuffer_f32" in splat
 
 
 def test_switches_and_errors(monkeypatch, tmp_path):

@@ -105,3 +105,39 @@ def test_release_host_heap_returns_freed_memory():
     assert xla_options.release_host_heap()
     assert rss_mib() < before - 50, "malloc_trim returned less than 50 MiB of ~250 MiB freed"
     assert len(keep) == 4096
+
+
+def test_map_large_allocations_maps_large_blocks():
+    """With the threshold set, 2 MiB blocks are mapped on their own (so a free unmaps them);
+    without it, once a 4 MiB block has been freed, glibc's dynamic threshold puts them in the
+    heap. Counted by mallinfo2's hblks. The setting is process-wide: subprocesses."""
+    import subprocess
+    import sys
+
+    if xla_options._glibc() is None or not hasattr(xla_options._glibc(), "mallinfo2"):
+        pytest.skip("not glibc >= 2.33")
+    script = """
+import ctypes, ctypes.util, sys
+from hrjax import xla_options
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]
+libc = ctypes.CDLL(ctypes.util.find_library("c"))
+libc.mallinfo2.restype = MallInfo2
+if sys.argv[1] == "1":
+    assert xla_options.map_large_allocations()
+first = bytearray(4 << 20)  # mapped, then freed: raises glibc's dynamic threshold to 4 MiB
+del first
+before = libc.mallinfo2().hblks
+blocks = [bytearray(2 << 20) for _ in range(50)]
+print(libc.mallinfo2().hblks - before)
+"""
+
+    def mapped_blocks(setting: bool) -> int:
+        out = subprocess.run([sys.executable, "-c", script, str(int(setting))],
+                             capture_output=True, text=True, check=True)
+        return int(out.stdout.split()[-1])
+
+    assert mapped_blocks(True) >= 50
+    assert mapped_blocks(False) < 50

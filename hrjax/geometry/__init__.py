@@ -9,6 +9,7 @@ from hrjax.geometry.camera import (
     backproject,
     pixel_grid,
     project,
+    reproject,
     scale_intrinsics,
     transform_points,
 )
@@ -44,6 +45,7 @@ __all__ = [
     "pose_vec_to_mat",
     "project",
     "quaternion_to_matrix",
+    "reproject",
     "scale_intrinsics",
     "skew",
     "transform_points",

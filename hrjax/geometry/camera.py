@@ -12,6 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from hrjax import kernels
+from hrjax.jax_util import jax_values
+
 # Points closer than this (in depth units) count as behind the camera.
 MIN_DEPTH = 1e-3
 
@@ -80,6 +83,58 @@ def project_xyz(
     u = K[0, 0] * x_n + K[0, 1] * y_n + K[0, 2]
     v = K[1, 1] * y_n + K[1, 2]
     return u, v, z
+
+
+def _reproject_xla(depth, T_b_from_a, K):
+    return project_xyz(*transform_xyz(T_b_from_a, *backproject_xyz(depth, K)), K)
+
+
+def _reproject_vjp_xla(depth, T_b_from_a, K, g_u, g_v, g_z):
+    return jax.vjp(_reproject_xla, depth, T_b_from_a, K)[1]((g_u, g_v, g_z))
+
+
+@jax.custom_vjp
+def _reproject_kernels(depth, T_b_from_a, K):
+    return jax.lax.platform_dependent(
+        depth, T_b_from_a, K, cpu=kernels.ops.reproject, default=_reproject_xla
+    )
+
+
+def _reproject_kernels_fwd(depth, T_b_from_a, K):
+    return _reproject_kernels(depth, T_b_from_a, K), (depth, T_b_from_a, K)
+
+
+def _reproject_kernels_bwd(residuals, cotangents):
+    return jax.lax.platform_dependent(
+        *residuals, *cotangents, cpu=kernels.ops.reproject_grad, default=_reproject_vjp_xla
+    )
+
+
+_reproject_kernels.defvjp(_reproject_kernels_fwd, _reproject_kernels_bwd)
+
+
+def reproject(
+    depth: ArrayLike, T_b_from_a: ArrayLike, K: ArrayLike, *, implementation: str | None = None
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Where each pixel of camera a lands in camera b: (H, W) depth, (4, 4), (3, 3) -> u, v, z.
+
+    ``project_xyz(*transform_xyz(T_b_from_a, *backproject_xyz(depth, K)), K)``, each (H, W).
+    Differentiable in all three inputs. ``implementation``: None (on CPU a C++ kernel and its
+    VJP, ``hrjax.kernels``), "xla" (the composition above) or "cpu_kernels"; they agree to
+    float rounding. XLA's CPU backend recomputes a pose built in the same program (its sine and
+    cosine) per pixel and reduces the pose's gradient in separate passes; the kernel does not.
+    """
+    depth = jnp.asarray(depth)
+    T_b_from_a = jnp.asarray(T_b_from_a, depth.dtype)
+    K = jnp.asarray(K, depth.dtype)
+    if depth.ndim != 2 or T_b_from_a.shape != (4, 4) or K.shape != (3, 3):
+        raise ValueError(
+            "reproject: expected depth (H, W), T_b_from_a (4, 4) and K (3, 3), got "
+            f"{depth.shape}, {T_b_from_a.shape} and {K.shape} (use jax.vmap for batches)"
+        )
+    if kernels.use_cpu_kernels(implementation, depth.dtype):
+        return _reproject_kernels(*jax_values(depth, T_b_from_a, K))
+    return _reproject_xla(depth, T_b_from_a, K)
 
 
 def scale_intrinsics(K: ArrayLike, scale_x: float, scale_y: float):

@@ -12,7 +12,9 @@ too but several times slower on CPU (see benchmarks/bench_warp.py).
 Under ``jax.vmap`` the scatter runs once over the flattened batch (``custom_vmap``) instead of
 as a batched scatter, which XLA's CPU backend executes much more slowly. On CPU the z-buffer is
 a C++ loop over the points in source order (``hrjax.kernels``): the first point of the smallest
-depth wins, which is the same rule.
+depth wins, which is the same rule. The loop projects the points itself; its projection agrees
+with XLA's to float rounding, so a point within rounding of a half-pixel boundary can land on
+the neighbouring pixel on one implementation and not the other.
 """
 
 from __future__ import annotations
@@ -25,15 +27,14 @@ from jax import custom_batching
 from jax.typing import ArrayLike
 
 from hrjax import kernels
-from hrjax.geometry.camera import MIN_DEPTH, backproject_xyz, project_xyz, transform_xyz
+from hrjax.geometry.camera import MIN_DEPTH, reproject
 
 
 def _splat_targets(depth, T_new_from_old, K):
     """Per example: flat target pixel of every source pixel (n = H*W where dropped) and its z."""
     H, W = depth.shape
     n = H * W
-    x, y, z = transform_xyz(T_new_from_old, *backproject_xyz(depth, K))
-    u, v, z = project_xyz(x, y, z, K)
+    u, v, z = reproject(depth, T_new_from_old, K, implementation="xla")
     u = jnp.round(u)
     v = jnp.round(v)
     keep = (z > MIN_DEPTH) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
@@ -60,17 +61,20 @@ def _zbuffer_xla(target: jax.Array, z: jax.Array):
     return source.reshape(B, n), zbuf.reshape(B, n)
 
 
+def _zbuffer_xla_batched(depth, T_new_from_old, K):
+    return _zbuffer_xla(*jax.vmap(_splat_targets)(depth, T_new_from_old, K))
+
+
 def _zbuffer_batched(
     depth: jax.Array, T_new_from_old: jax.Array, K: jax.Array, use_kernels: bool = False
 ):
     """(B, H, W) depth, (B, 4, 4), (B, 3, 3) -> per-pixel winning source index (B, H*W), n at
     holes, and the winning depth (B, H*W), inf at holes. One flat scatter over the batch, or on
-    CPU one C++ loop (``hrjax.kernels``) when ``use_kernels``."""
-    target, z = jax.vmap(_splat_targets)(depth, T_new_from_old, K)
+    CPU one C++ loop that also projects the points (``hrjax.kernels``) when ``use_kernels``."""
     if not use_kernels:
-        return _zbuffer_xla(target, z)
+        return _zbuffer_xla_batched(depth, T_new_from_old, K)
     return jax.lax.platform_dependent(
-        target, z, cpu=kernels.ops.zbuffer, default=_zbuffer_xla
+        depth, T_new_from_old, K, cpu=kernels.ops.splat_zbuffer, default=_zbuffer_xla_batched
     )
 
 
@@ -110,7 +114,7 @@ def forward_warp(
     z <= MIN_DEPTH or landing outside the image are dropped, never clamped onto the border.
     Gradients flow to ``image`` only (the z-buffer is piecewise constant in depth and pose).
     ``implementation``: None, "xla" or "cpu_kernels" (the z-buffer as a C++ loop on CPU), see
-    ``hrjax.kernels``; all pick the same winners.
+    ``hrjax.kernels``; all pick the same winners (up to float rounding of the projection).
 
     Returns:
       image: (H, W, C) splatted colours, 0 at holes.

@@ -20,7 +20,8 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from hrjax import kernels
-from hrjax.geometry.camera import MIN_DEPTH, backproject_xyz, project_xyz, transform_xyz
+from hrjax.geometry.camera import MIN_DEPTH, reproject
+from hrjax.jax_util import jax_values
 
 # Slack (pixels) of the validity test at the image border: float32 round-off of the
 # back-projection / projection round trip moves border pixels of an identity warp by ~1e-6 px.
@@ -184,7 +185,7 @@ def bilinear_sample(
     image = jnp.asarray(image)
     coords = jnp.asarray(coords, dtype=image.dtype)
     use_kernels = kernels.use_cpu_kernels(implementation, image.dtype)
-    return _sample_many(use_kernels, (image,), coords[..., 0], coords[..., 1])[0]
+    return _sample_many(use_kernels, jax_values(image), coords[..., 0], coords[..., 1])[0]
 
 
 def inverse_warp(
@@ -221,8 +222,7 @@ def inverse_warp(
     H, W = tgt_depth.shape
     T = jnp.asarray(T_ref_from_tgt, ref_image.dtype)
     K = jnp.asarray(K, ref_image.dtype)
-    x, y, z = transform_xyz(T, *backproject_xyz(tgt_depth, K))
-    u, v, projected_depth = project_xyz(x, y, z, K)
+    u, v, projected_depth = reproject(tgt_depth, T, K, implementation=implementation)
     tol = BORDER_TOLERANCE
     valid = (
         (projected_depth > MIN_DEPTH)
@@ -231,8 +231,8 @@ def inverse_warp(
     valid = valid.astype(ref_image.dtype)
     use_kernels = kernels.use_cpu_kernels(implementation, ref_image.dtype)
     if ref_depth is None:
-        (image,) = _sample_many(use_kernels, (ref_image,), u, v)
+        (image,) = _sample_many(use_kernels, jax_values(ref_image), u, v)
         return image, valid, projected_depth, None
     ref_depth = jnp.asarray(ref_depth, ref_image.dtype)
-    image, sampled = _sample_many(use_kernels, (ref_image, ref_depth[..., None]), u, v)
+    image, sampled = _sample_many(use_kernels, jax_values(ref_image, ref_depth[..., None]), u, v)
     return image, valid, projected_depth, sampled[..., 0]

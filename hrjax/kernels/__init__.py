@@ -2,8 +2,9 @@
 
 XLA's CPU backend executes gathers, scatters and scatter-mins element by element, and
 materialises the SSIM's box statistics image-sized several times over; the bilinear sampler,
-its gradients, the z-buffer (``warp_kernels.cc``) and the photometric error with its gradients
-(``photometric_kernels.cc``) are short loops in C++ instead, compiled on first use by
+its gradients, the z-buffer (``warp_kernels.cc``), the photometric error with its gradients
+(``photometric_kernels.cc``) and the reprojection of a depth map with its VJP
+(``camera_kernels.cc``) are short loops in C++ instead, compiled on first use by
 ``loader.py``. Their callers pick them with ``jax.lax.platform_dependent``, so a jitted function
 still lowers to the pure-JAX version on GPU and TPU, and on CPU when the kernels cannot be built.
 

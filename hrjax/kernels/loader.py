@@ -29,14 +29,17 @@ import jax
 import jaxlib
 
 _HERE = Path(__file__).parent
-SOURCES = (_HERE / "warp_kernels.cc", _HERE / "photometric_kernels.cc")
-HEADERS = (_HERE / "parallel_for.h",)
-CXXFLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
+SOURCES = tuple(_HERE / f"{name}_kernels.cc" for name in ("warp", "photometric", "camera"))
+HEADERS = (_HERE / "parallel_for.h", _HERE / "camera.h")
+# -fopenmp-simd: `#pragma omp simd` only (vectorised reductions), no OpenMP runtime;
+# -fno-trapping-math: lets GCC turn float comparisons into selects (no value changes).
+CXXFLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp-simd", "-fno-trapping-math")
 # Handler symbols in the library; each is registered under the same name.
 TARGETS = tuple(
     f"hrjax_{op}_{dtype}"
-    for op in ("bilinear_forward", "bilinear_backward_coords", "bilinear_backward_image", "zbuffer",
-               "photometric_error", "photometric_error_grad")
+    for op in ("bilinear_forward", "bilinear_backward_coords", "bilinear_backward_image",
+               "splat_zbuffer", "photometric_error", "photometric_error_grad", "reproject",
+               "reproject_grad")
     for dtype in ("f32", "f64")
 )
 ENV_SWITCH = "HRJAX_CPU_KERNELS"

@@ -64,11 +64,29 @@ def bilinear_backward_image(
     return _call("bilinear_backward_image", cotangent.dtype, out, u, v, cotangent)
 
 
-def zbuffer(target: jax.Array, z: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(n,) int32 target pixel per source pixel (n = dropped), (n,) depth -> per target pixel
-    the winning source index (n at holes) and its depth (inf at holes)."""
-    results = (jax.ShapeDtypeStruct(target.shape, np.int32), jax.ShapeDtypeStruct(z.shape, z.dtype))
-    return tuple(_call("zbuffer", z.dtype, results, target, z))
+def reproject(depth: jax.Array, T_b_from_a: jax.Array, K: jax.Array) -> tuple:
+    """(H, W) depth of camera a, (4, 4), (3, 3) -> u, v, z (H, W) in camera b
+    (``hrjax.geometry.camera.reproject``)."""
+    out = jax.ShapeDtypeStruct(depth.shape, depth.dtype)
+    return tuple(_call("reproject", depth.dtype, (out,) * 3, depth, T_b_from_a, K))
+
+
+def reproject_grad(
+    depth: jax.Array, T_b_from_a: jax.Array, K: jax.Array, g_u: jax.Array, g_v: jax.Array,
+    g_z: jax.Array,
+) -> tuple:
+    """(H, W) cotangents of ``reproject``'s u, v, z -> those of depth, T (4, 4) and K (3, 3)."""
+    results = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (depth, T_b_from_a, K))
+    return tuple(_call("reproject_grad", depth.dtype, results, depth, T_b_from_a, K, g_u, g_v, g_z))
+
+
+def splat_zbuffer(depth: jax.Array, T_new_from_old: jax.Array, K: jax.Array) -> tuple:
+    """(..., H, W) depth, (..., 4, 4), (..., 3, 3) -> per target pixel (..., H*W) the winning
+    source index (H*W at holes) and its depth (inf at holes), as ``hrjax.geometry.splat``'s
+    z-buffer."""
+    shape = depth.shape[:-2] + (depth.shape[-2] * depth.shape[-1],)
+    results = (jax.ShapeDtypeStruct(shape, np.int32), jax.ShapeDtypeStruct(shape, depth.dtype))
+    return tuple(_call("splat_zbuffer", depth.dtype, results, depth, T_new_from_old, K))
 
 
 def photometric_error(a: jax.Array, b: jax.Array, l1_weight: float) -> jax.Array:

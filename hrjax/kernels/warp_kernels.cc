@@ -10,6 +10,7 @@
 // row-major; B = the product of the leading (vmapped) dimensions.
 
 #include <algorithm>
+#include <cmath>
 #include <atomic>
 #include <cstdint>
 #include <limits>
@@ -18,6 +19,7 @@
 #include <thread>
 #include <vector>
 
+#include "camera.h"
 #include "parallel_for.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -427,37 +429,68 @@ ffi::Error BilinearBackwardImage(ffi::ThreadPool pool, ffi::Buffer<D> u, ffi::Bu
   return ffi::Error::Success();
 }
 
-// target (..., n) int32: flat target pixel of every source pixel, n where the point is dropped;
-// z (..., n). Outputs per target pixel the winning source index (n at holes) and its depth (inf
-// at holes): the smallest z, and among equal z the smallest source index, as the two
-// scatter-mins of hrjax/geometry/splat.py.
+// round(x) half to even, as jnp.round, for |x| < 2^22 (float) or 2^51 (double): adding and
+// subtracting 1.5 * 2^mantissa rounds in the FPU's default mode. Larger |x| are returned as
+// they are: they are integers already (double) or far outside any image (float).
+template <typename T>
+HRJAX_INLINE T RoundHalfEven(T x) {
+  constexpr int kMantissa = std::numeric_limits<T>::digits - 1;
+  const T magic = T(1.5) * T(int64_t{1} << kMantissa);
+  return std::abs(x) < T(int64_t{1} << (kMantissa - 1)) ? (x + magic) - magic : x;
+}
+
+// depth (..., H, W), T_new_from_old (..., 4, 4), K (..., 3, 3). Every pixel is reprojected
+// (camera.h) and rounded to the nearest pixel; points with z <= MIN_DEPTH or outside the image
+// are dropped. Outputs per target pixel (..., H * W) the winning source index (H * W at holes)
+// and its depth (inf at holes): the smallest z, and among equal z the smallest source index,
+// as the two scatter-mins of hrjax/geometry/splat.py.
 template <ffi::DataType D>
-ffi::Error ZBuffer(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> target, ffi::Buffer<D> z,
-                   ffi::ResultBuffer<ffi::S32> source, ffi::ResultBuffer<D> zbuf) {
+ffi::Error SplatZBuffer(ffi::ThreadPool pool, ffi::Buffer<D> depth, ffi::Buffer<D> pose,
+                        ffi::Buffer<D> K, ffi::ResultBuffer<ffi::S32> source,
+                        ffi::ResultBuffer<D> zbuf) {
   using T = ffi::NativeType<D>;
-  if (target.dimensions().size() < 1 || z.element_count() != target.element_count()) {
-    return ffi::Error::InvalidArgument("zbuffer: target and z must have one shape (..., n)");
+  const auto dims = depth.dimensions();
+  if (dims.size() < 2) {
+    return ffi::Error::InvalidArgument("splat_zbuffer: depth must be (..., H, W)");
   }
-  const int64_t n = target.dimensions().back();
-  const int64_t B = BatchOf(target, n);
-  const int32_t* tg = target.typed_data();
-  const T* zs = z.typed_data();
-  int32_t* src = source->typed_data();
-  T* zb = zbuf->typed_data();
+  const int64_t H = dims[dims.size() - 2], W = dims.back(), n = H * W;
+  const int64_t B = BatchOf(depth, n);
+  if (n >= (int64_t{1} << 31) || static_cast<int64_t>(pose.element_count()) != 16 * B ||
+      static_cast<int64_t>(K.element_count()) != 9 * B ||
+      static_cast<int64_t>(source->element_count()) != B * n ||
+      static_cast<int64_t>(zbuf->element_count()) != B * n) {
+    return ffi::Error::InvalidArgument(
+        "splat_zbuffer: depth (..., H, W), T (..., 4, 4), K (..., 3, 3), outputs (..., H * W)");
+  }
   ParallelFor(pool, B, [&](int64_t b) {
-    const int32_t* t = tg + b * n;
-    const T* zz = zs + b * n;
-    int32_t* s = src + b * n;
-    T* best = zb + b * n;
+    const hrjax::Rigid<T> P(pose.typed_data() + 16 * b);
+    const hrjax::Intrinsics<T> k(K.typed_data() + 9 * b);
+    int32_t* s = source->typed_data() + b * n;
+    T* best = zbuf->typed_data() + b * n;
     std::fill(s, s + n, static_cast<int32_t>(n));
     std::fill(best, best + n, std::numeric_limits<T>::infinity());
-    for (int64_t i = 0; i < n; ++i) {
-      const int64_t k = t[i];
-      if (k < 0 || k >= n) continue;
-      // Strict: in increasing i the first of equal depths stays.
-      if (zz[i] < best[k]) {
-        best[k] = zz[i];
-        s[k] = static_cast<int32_t>(i);
+    std::vector<T> u(W), v(W), z(W);
+    std::vector<int32_t> target(W);
+    const T min_depth = T(hrjax::kMinDepth), u_max = T(W - 1), v_max = T(H - 1);
+    for (int64_t r = 0; r < H; ++r) {
+      hrjax::ReprojectRow(depth.typed_data() + b * n + r * W, P, k, W, r, u.data(), v.data(),
+                          z.data());
+#pragma omp simd
+      for (int32_t c = 0; c < W; ++c) {
+        const T col = RoundHalfEven(u[c]), row = RoundHalfEven(v[c]);
+        const bool keep = z[c] > min_depth && col >= T(0) && col <= u_max && row >= T(0) &&
+                          row <= v_max;
+        target[c] = keep ? static_cast<int32_t>(row) * static_cast<int32_t>(W) +
+                               static_cast<int32_t>(col)
+                         : -1;
+      }
+      // In increasing source index, strict: the first of equal depths stays.
+      for (int64_t c = 0; c < W; ++c) {
+        const int32_t t = target[c];
+        if (t >= 0 && z[c] < best[t]) {
+          best[t] = z[c];
+          s[t] = static_cast<int32_t>(r * W + c);
+        }
       }
     }
   });
@@ -491,10 +524,11 @@ ffi::Error ZBuffer(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> target, ffi::Buff
                                     .Arg<ffi::Buffer<DTYPE>>()                              \
                                     .Arg<ffi::Buffer<DTYPE>>()                              \
                                     .Ret<ffi::Buffer<DTYPE>>());                            \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(hrjax_zbuffer_##SUFFIX, ZBuffer<DTYPE>,                     \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(hrjax_splat_zbuffer_##SUFFIX, SplatZBuffer<DTYPE>,           \
                                 ffi::Ffi::Bind()                                            \
                                     .Ctx<ffi::ThreadPool>()                                 \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                           \
+                                    .Arg<ffi::Buffer<DTYPE>>()                              \
+                                    .Arg<ffi::Buffer<DTYPE>>()                              \
                                     .Arg<ffi::Buffer<DTYPE>>()                              \
                                     .Ret<ffi::Buffer<ffi::S32>>()                           \
                                     .Ret<ffi::Buffer<DTYPE>>());

@@ -273,9 +273,11 @@ def train(
             )
             # Compile before the first step and return the compiler's freed heap to the OS
             # before that step runs, so the first step's peak is the step's own and not the
-            # compiler's leftovers plus the step's.
+            # compiler's leftovers plus the step's; from then on, large blocks go back to the
+            # OS when freed, so resident memory does not creep up from step to step.
             deadline = None if max_seconds is None else time.perf_counter() + max_seconds
             pending = [dist.shard_batch(next(batches), mesh)]
+            xla_options.map_large_allocations()
             global_step.lower(state, pending[0]).compile()  # the call below reuses it
             xla_options.release_host_heap()
             bar = None

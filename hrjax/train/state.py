@@ -95,6 +95,37 @@ def merge_model(graphdef: nnx.GraphDef, state: TrainState) -> nnx.Module:
     return nnx.merge(graphdef, state.params, state.batch_stats, copy=True)
 
 
+# Compiler options of the one-off initialisation programs on CPU: unoptimised code compiles in
+# a third of the time, and the program runs once.
+_INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _run_once(fun, *args):
+    """``fun(*args)`` as one jitted program that is compiled, run and dropped (not cached)."""
+    options = _INIT_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+    return jax.jit(fun).lower(*args).compile(options)(*args)
+
+
+def _init_model_state(model_config: ModelConfig, seed: int):
+    """(graphdef, params, batch_stats) of ``build_model(model_config, seed=seed)``.
+
+    Eagerly, every initialiser is compiled and run on its own, and JAX keeps those executables
+    for the rest of the process: for the paper's networks on 2 CPU cores, 15 s and 0.16 GiB
+    of resident memory. As one program, 8 s, and nothing stays. The values agree with eager
+    initialisation to float rounding. Pretrained encoder weights are read afterwards.
+    """
+    from hrjax.models import load_pretrained_encoders
+
+    fresh = dataclasses.replace(model_config, pretrained_encoder="")
+    graphdef, _, _ = split_model(nnx.eval_shape(lambda: build_model(fresh, seed=seed)))
+    params, batch_stats = _run_once(lambda: split_model(build_model(fresh, seed=seed))[1:])
+    if model_config.pretrained_encoder:
+        model = nnx.merge(graphdef, params, batch_stats)
+        load_pretrained_encoders(model, model_config.pretrained_encoder)
+        graphdef, params, batch_stats = split_model(model)
+    return graphdef, params, batch_stats
+
+
 def create_train_state(
     config: Config, optimizer: optax.GradientTransformation | None = None, *, model=None
 ) -> tuple[nnx.GraphDef, TrainState]:
@@ -104,14 +135,15 @@ def create_train_state(
     """
     optimizer = make_optimizer(config.optim) if optimizer is None else optimizer
     if model is None:
-        model = build_model(config.model, seed=config.train.seed)
-    graphdef, params, batch_stats = split_model(model)
+        graphdef, params, batch_stats = _init_model_state(config.model, config.train.seed)
+    else:
+        graphdef, params, batch_stats = split_model(model)
     rng = jax.random.key_data(jax.random.fold_in(jax.random.key(config.train.seed), 1))
     state = TrainState(
         step=jnp.zeros((), jnp.int32),
         params=params,
         batch_stats=batch_stats,
-        opt_state=optimizer.init(params),
+        opt_state=_run_once(optimizer.init, params),
         rng=rng,
         skipped=jnp.zeros((), jnp.int32),
     )
