@@ -10,8 +10,8 @@
 // row-major; B = the product of the leading (vmapped) dimensions.
 
 #include <algorithm>
-#include <cmath>
 #include <atomic>
+#include <cmath>
 #include <cstdint>
 #include <limits>
 #include <memory>
