@@ -49,6 +49,8 @@ ffi::Error CheckShapes(const char* op, const ffi::Buffer<D>& depth, const ffi::B
   s.H = dims[dims.size() - 2];
   s.W = dims[dims.size() - 1];
   s.B = s.H * s.W == 0 ? 0 : static_cast<int64_t>(depth.element_count()) / (s.H * s.W);
+  if (s.W >= (int64_t{1} << 31))  // the row loops count columns in int32 (it vectorises)
+    return ffi::Error::InvalidArgument(std::string(op) + ": more than 2^31 columns");
   if (static_cast<int64_t>(pose.element_count()) != 16 * s.B ||
       static_cast<int64_t>(K.element_count()) != 9 * s.B)
     return ffi::Error::InvalidArgument(std::string(op) +
@@ -56,7 +58,7 @@ ffi::Error CheckShapes(const char* op, const ffi::Buffer<D>& depth, const ffi::B
   return ffi::Error::Success();
 }
 
-template <typename T, typename Buf>
+template <typename Buf>
 bool SameSize(const Buf& buffer, const Shape& s) {
   return static_cast<int64_t>(buffer.element_count()) == s.B * s.H * s.W;
 }
@@ -68,7 +70,7 @@ ffi::Error Reproject(ffi::ThreadPool pool, ffi::Buffer<D> depth, ffi::Buffer<D> 
   using T = ffi::NativeType<D>;
   Shape s;
   if (auto e = CheckShapes("reproject", depth, pose, K, s); e.failure()) return e;
-  if (!SameSize<T>(*u, s) || !SameSize<T>(*v, s) || !SameSize<T>(*z, s))
+  if (!SameSize(*u, s) || !SameSize(*v, s) || !SameSize(*z, s))
     return ffi::Error::InvalidArgument("reproject: u, v, z must be shaped like depth");
   const int64_t blocks = (s.H + kRowsPerBlock - 1) / kRowsPerBlock, plane = s.H * s.W;
   ParallelFor(pool, s.B * blocks, [&](int64_t item) {
@@ -152,8 +154,8 @@ ffi::Error ReprojectGrad(ffi::ThreadPool pool, ffi::Buffer<D> depth, ffi::Buffer
   using T = ffi::NativeType<D>;
   Shape s;
   if (auto e = CheckShapes("reproject_grad", depth, pose, K, s); e.failure()) return e;
-  if (!SameSize<T>(gu, s) || !SameSize<T>(gv, s) || !SameSize<T>(gz, s) ||
-      !SameSize<T>(*g_depth, s))
+  if (!SameSize(gu, s) || !SameSize(gv, s) || !SameSize(gz, s) ||
+      !SameSize(*g_depth, s))
     return ffi::Error::InvalidArgument("reproject_grad: cotangents must be shaped like depth");
   if (static_cast<int64_t>(g_pose->element_count()) != 16 * s.B ||
       static_cast<int64_t>(g_K->element_count()) != 9 * s.B)
