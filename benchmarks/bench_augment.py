@@ -3,7 +3,7 @@
 Rows, per image size, batch of 4 synthetic-street frames with their exact depth and T_aug drawn
 from the default (6-DoF) config:
 
-  views telea (callback in jit)  batched ``augment_view`` with Telea through ``jax.pure_callback``
+  views telea (callback in jit)  batched ``augment_view`` with Telea through the host callback
   views telea host part          ``telea_inpaint_host`` alone: the host share of the row above
   views diffuse (jit)            the pure-JAX filler
       reference for these three: the NumPy/OpenCV-only path (NumPy z-buffer splat, cv2.dilate,

@@ -4,16 +4,13 @@
 forward-warps a frame through it and fills the H3 = dilate(H') - H' pixels; ``augmentation_loss``
 supervises every level of the PoseNet chain on (X^t, X^t_aug) with T_aug.
 
-Where Telea runs. ``filler="telea"`` calls OpenCV through ``jax.pure_callback`` inside the jitted
-step (batch-aware: one host call per vmapped batch, one per shard under shard_map) rather than
-between two jitted stages of the input pipeline. benchmarks/bench_augment.py measured both (2
-shared CPU cores, batch 4, 2 PoseNets at width 0.25): the callback added 26% to the L_aug
-loss+grad at 128x416 and the two-stage version 42%, since it needs a second DepthNet pass for
-the depth to splat with and a device-host-device round trip between two dispatches; the
-callback also keeps the train step one pure function for shard_map. On an accelerator the
-callback stalls the device for the host's Telea time (about 150 ms per batch at 256x832 here):
-choose ``filler="diffuse"`` there, pure JAX, cheaper (40 ms per batch at 256x832 on CPU for the
-whole view) and, on the synthetic street, closer to the truth on H3 pixels than Telea.
+Where Telea runs. ``filler="telea"`` calls OpenCV through a host callback inside the jitted
+step (``hrjax.kernels.host_callback``; batch-aware: one host call per shard and step) rather
+than between two jitted stages of the input pipeline, which would need a second DepthNet pass
+for the depth to splat with and a device-host-device round trip between two dispatches; the
+callback also keeps the train step one pure function for shard_map. On an accelerator it
+stalls the device for the host's Telea time: ``filler="diffuse"`` is pure JAX and stays on the
+device. docs/performance.md has the measurements.
 """
 
 from hrjax.augment.holes import (

@@ -57,7 +57,7 @@ def augment_view(
       K: (3, 3) intrinsics of both views.
       dilation: side of the square kernel of dilate(H'); odd.
       radius: Telea's inpainting radius.
-      filler: "telea" (OpenCV on the host, via pure_callback) or "diffuse" (pure JAX).
+      filler: "telea" (OpenCV on the host, via a host callback) or "diffuse" (pure JAX).
       diffuse_iterations: passes of the diffuse filler; default dilation // 2, the fewest that
         reach every H3 pixel.
 
