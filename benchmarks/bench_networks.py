@@ -7,6 +7,9 @@ hrjax and the reference are timed interleaved (one call of each per round), so t
 shared machine hits both alike; medians after warm-up, compile time reported separately.
 
     python benchmarks/bench_networks.py [--shapes 128x416 256x832] [--batch 4] [--quick] [--json FILE]
+
+Each row also reports FLOPs and bytes from XLA's cost analysis (convolutions counted again from
+the graph's shapes) and the achieved FLOP/s as a fraction of this machine's jitted matmul rate.
 """
 
 from __future__ import annotations
@@ -26,7 +29,16 @@ from flax import nnx
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import Row, format_table, machine_summary, report  # noqa: E402
+from common import (  # noqa: E402
+    Row,
+    compiled_cost,
+    count_conv_flops,
+    format_table,
+    jax_copy_bandwidth_gbs,
+    machine_summary,
+    matmul_gflops,
+    report,
+)
 
 from hrjax import xla_options  # noqa: E402
 from hrjax.models import DepthNet, PoseNet, ResNet18Encoder, count_params  # noqa: E402
@@ -88,7 +100,7 @@ def jax_forward_backward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], ob
         return _functional(model(*inputs)), nnx.state(model, nnx.BatchStat)
 
     grad_fn = xla_options.jit(jax.grad(loss, has_aux=True))
-    return lambda: grad_fn(params, rest, *inputs)
+    return _with_cost(lambda: grad_fn(params, rest, *inputs), grad_fn, params, rest, *inputs)
 
 
 def jax_forward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], object]:
@@ -96,7 +108,15 @@ def jax_forward(net: nnx.Module, *inputs: jax.Array) -> Callable[[], object]:
     net.eval()
     graphdef, state = nnx.split(net)
     apply = xla_options.jit(lambda state, *inputs: nnx.merge(graphdef, state)(*inputs))
-    return lambda: apply(state, *inputs)
+    return _with_cost(lambda: apply(state, *inputs), apply, state, *inputs)
+
+
+def _with_cost(run: Callable[[], object], jitted, *args) -> Callable[[], object]:
+    """``run`` with ``run.cost()``: (FLOPs, bytes) of ``jitted(*args)`` from XLA's cost analysis and
+    ``run.conv_flops()``: its convolutions' FLOPs counted from the traced graph."""
+    run.cost = lambda: compiled_cost(jitted.lower(*args).compile())
+    run.conv_flops = lambda: count_conv_flops(jax.make_jaxpr(jitted)(*args).jaxpr)
+    return run
 
 
 def torch_forward(net, *inputs):
@@ -117,7 +137,7 @@ NETWORKS = {
 }
 
 
-def bench_network(name: str, batch: int, height: int, width: int, args) -> list[Row]:
+def bench_network(name: str, batch: int, height: int, width: int, args, peaks=None) -> list[Row]:
     make_jax, make_torch, num_inputs = NETWORKS[name]
     rng = np.random.default_rng(0)
     images = [rng.uniform(0, 1, (batch, height, width, 3)).astype(np.float32) for _ in range(num_inputs)]
@@ -145,10 +165,19 @@ def bench_network(name: str, batch: int, height: int, width: int, args) -> list[
     j_fwd, t_fwd = time_interleaved([fwd, torch_fwd], repeats=args.repeats, min_time_s=args.min_time / 2)
     params = count_params(net)
     note = f"load {load}, compile {compile_fb:.1f} s, {params / 1e6:.2f} M params"
-    return [
-        Row(f"networks/{name}/fwd+bwd", shape, j_fb, t_fb, reference="torch eager" if torch else ""),
-        Row(f"networks/{name}/fwd", shape, j_fwd, t_fwd, reference="torch eager" if torch else ""),
-    ], note
+    rows = []
+    for kind, fn, ms, ref_ms in (("fwd+bwd", fb, j_fb, t_fb), ("fwd", fwd, j_fwd, t_fwd)):
+        flops, nbytes = fn.cost()
+        extra = {"gflop": flops / 1e9, "gbytes": nbytes / 1e9, "conv_gflop_counted": fn.conv_flops() / 1e9}
+        if peaks is not None:
+            achieved = flops / (ms * 1e6)
+            extra.update(achieved_gflops=achieved, fraction_of_matmul=achieved / peaks[0],
+                         compute_floor_ms=flops / (peaks[0] * 1e6), memory_floor_ms=nbytes / (peaks[1] * 1e6))
+            note += (f"; {kind}: {flops / 1e9:.1f} GFLOP (convolutions counted: {extra['conv_gflop_counted']:.1f}), "
+                     f"{nbytes / 1e9:.2f} GB, {achieved:.0f} GFLOP/s = {achieved / peaks[0]:.0%} of the matmul rate")
+        rows.append(Row(f"networks/{name}/{kind}", shape, ms, ref_ms, reference="torch eager" if torch else "",
+                        extra=extra))
+    return rows, note
 
 
 def main(argv=None) -> int:
@@ -171,11 +200,13 @@ def main(argv=None) -> int:
         args.shapes, args.repeats, args.min_time = ["128x416"], 4, 0.0
     print(machine_summary(), f"| torch {torch.__version__ if torch else 'not installed'}"
           f" ({torch.get_num_threads() if torch else 0} threads)")
+    peaks = (matmul_gflops(), jax_copy_bandwidth_gbs())
+    print(f"this machine: {peaks[0]:.0f} GFLOP/s on a 2048x2048 float32 matmul, {peaks[1]:.1f} GB/s copy bandwidth")
     rows, notes = [], []
     for shape in args.shapes:
         height, width = (int(v) for v in shape.split("x"))
         for name in args.networks:
-            new_rows, note = bench_network(name, args.batch, height, width, args)
+            new_rows, note = bench_network(name, args.batch, height, width, args, peaks)
             rows += new_rows
             notes.append(f"{name} {shape}: {note}")
             print(format_table(new_rows), flush=True)

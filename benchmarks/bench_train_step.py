@@ -19,11 +19,17 @@ the memory worker also sets ``xla_options.map_large_allocations`` as the loop do
 timed rows do not, since that setting would apply to the torch step in the same process too.
 
     python benchmarks/bench_train_step.py [--quick] [--memory] [--scaling] [--json FILE]
+
+Each row also reports the step's FLOPs and bytes (XLA's cost analysis of the compiled step; the
+convolutions' FLOPs counted again from the traced graph's shapes as a cross-check), the achieved
+FLOP/s as a fraction of this machine's jitted matmul rate, and the compute and memory floors
+from that rate and the copy bandwidth, both measured at the start of the run.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -36,9 +42,20 @@ import jax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from bench_networks import load_average, time_interleaved  # noqa: E402
-from common import Row, format_table, machine_summary, report, time_fn  # noqa: E402
+from common import (  # noqa: E402
+    Row,
+    compiled_cost,
+    count_conv_flops,
+    format_table,
+    jax_copy_bandwidth_gbs,
+    machine_summary,
+    matmul_gflops,
+    report,
+    time_fn,
+)
 
 from hrjax import xla_options  # noqa: E402
+from hrjax.kernels import ENV_SWITCH  # noqa: E402
 from train_steps import BATCH, EXTRA_OVERRIDES_ENV, HrjaxStep, TorchStep  # noqa: E402
 
 try:  # torch is optional
@@ -51,16 +68,35 @@ def row_name(num_pose_nets: int, augment: bool) -> str:
     return f"train_step/M{num_pose_nets}" + ("+aug" if augment else "")
 
 
+@contextlib.contextmanager
+def _kernels_env(enabled: bool):
+    """HRJAX_CPU_KERNELS for the steps traced inside (the switch is read at trace time)."""
+    old = os.environ.get(ENV_SWITCH)
+    os.environ[ENV_SWITCH] = "1" if enabled else "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(ENV_SWITCH)
+        else:
+            os.environ[ENV_SWITCH] = old
+
+
 def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats: int, min_time: float,
-            reference: bool = True, separate: bool = False):
+            reference: bool = True, separate: bool = False, kernels: bool = True, peaks=None):
     """(Row, note): interleaved medians of the hrjax and torch steps (torch only with ``reference``);
-    with ``separate``, all hrjax steps first and then all torch steps."""
-    hr = HrjaxStep(num_pose_nets, augment, height, width)
-    start = time.perf_counter()
-    hr.step.lower(hr.state, hr.batch).compile()  # the calls reuse it
-    xla_options.release_host_heap()  # as the train loop does before its first step
-    jax.block_until_ready(hr())
-    first_s = time.perf_counter() - start
+    with ``separate``, all hrjax steps first and then all torch steps. ``kernels=False`` traces the
+    hrjax step with ``HRJAX_CPU_KERNELS=0`` (the pure-JAX warps and losses); ``peaks`` =
+    (matmul GFLOP/s, copy GB/s) of this machine adds the step's fractions of them."""
+    with _kernels_env(kernels):
+        hr = HrjaxStep(num_pose_nets, augment, height, width)
+        start = time.perf_counter()
+        compiled = hr.step.lower(hr.state, hr.batch).compile()  # the calls reuse it
+        xla_options.release_host_heap()  # as the train loop does before its first step
+        jax.block_until_ready(hr())
+        first_s = time.perf_counter() - start
+        conv_flops = count_conv_flops(jax.make_jaxpr(hr.step)(hr.state, hr.batch).jaxpr)
+    flops, nbytes = compiled_cost(compiled)
     ref = TorchStep(num_pose_nets, height, width) if (torch is not None and reference and not augment) else None
     load_before = load_average()
     cpu_before = os.times()
@@ -80,8 +116,20 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
         f"{row_name(num_pose_nets, augment)} {height}x{width}: first call {first_s:.1f} s, {hr.num_params / 1e6:.2f} M params"
     )
     note += f", load {load_before}, process cores busy {busy:.2f} (both frameworks together)"
-    row = Row(row_name(num_pose_nets, augment), f"{BATCH}x{height}x{width}", hr_ms, ref_ms,
-              reference="torch eager" if ref else "")
+    extra = {"gflop": flops / 1e9, "gbytes": nbytes / 1e9, "conv_gflop_counted": conv_flops / 1e9,
+             "kernels": kernels}
+    if peaks is not None and hr_ms > 0:
+        peak_gflops, peak_gbs = peaks
+        achieved = flops / (hr_ms * 1e6)
+        extra.update(achieved_gflops=achieved, fraction_of_matmul=achieved / peak_gflops,
+                     compute_floor_ms=flops / (peak_gflops * 1e6), memory_floor_ms=nbytes / (peak_gbs * 1e6))
+        note += (f"\n  cost analysis {flops / 1e9:.1f} GFLOP (convolutions counted from the graph: "
+                 f"{conv_flops / 1e9:.1f}), {nbytes / 1e9:.2f} GB; {achieved:.0f} GFLOP/s = "
+                 f"{achieved / peak_gflops:.0%} of the matmul rate ({peak_gflops:.0f}); floors: compute "
+                 f"{extra['compute_floor_ms']:.0f} ms, memory {extra['memory_floor_ms']:.0f} ms")
+    name = row_name(num_pose_nets, augment) + ("" if kernels else "/no_kernels")
+    row = Row(name, f"{BATCH}x{height}x{width}", hr_ms, ref_ms,
+              reference="torch eager" if ref else "", extra=extra)
     return row, note
 
 
@@ -99,7 +147,9 @@ def peak_rss(framework: str, num_pose_nets: int, augment: bool, height: int, wid
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="+", default=["128x416"], help="HxW (add 256x832 for the paper size)")
-    parser.add_argument("--rows", nargs="+", default=["M1", "M2", "M2+aug"], help="M1, M2, M2+aug, ...")
+    parser.add_argument("--rows", nargs="+", default=["M1", "M1/no_kernels", "M2", "M2+aug", "M2+aug/no_kernels"],
+                        help="M1, M2, M2+aug, ...; a /no_kernels suffix traces that step with HRJAX_CPU_KERNELS=0 "
+                        "(the payoff of the C++ kernels)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--min-time", type=float, default=0.0, help="seconds of timed rounds per row")
     parser.add_argument("--quick", action="store_true", help="128x416, M1 only, 3 rounds")
@@ -126,22 +176,26 @@ def main(argv=None) -> int:
     print(machine_summary(), f"| torch {torch.__version__ if torch else 'not installed'}"
           f" ({torch.get_num_threads() if torch else 0} threads) | XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
           + (f" | --set {' '.join(args.set)}" if args.set else ""))
+    peaks = (matmul_gflops(), jax_copy_bandwidth_gbs())
+    print(f"this machine: {peaks[0]:.0f} GFLOP/s on a 2048x2048 float32 matmul, {peaks[1]:.1f} GB/s "
+          "copy bandwidth (jitted, all threads)")
     configs = []
     for shape in args.shapes:
         h, w = (int(v) for v in shape.split("x"))
         for spec in args.rows:
+            spec, _, variant = spec.partition("/")
             m, _, aug = spec.partition("+")
-            configs.append((int(m.lstrip("M")), aug == "aug", h, w))
+            configs.append((int(m.lstrip("M")), aug == "aug", h, w, variant != "no_kernels"))
     rows, notes = [], []
-    for m, aug, h, w in configs:
+    for m, aug, h, w, kernels in configs:
         row, note = measure(m, aug, h, w, args.repeats, args.min_time, reference=not args.no_reference,
-                            separate=args.separate)
+                            separate=args.separate, kernels=kernels, peaks=peaks)
         rows.append(row)
         notes.append(note)
         print(format_table([row]), "\n" + note, flush=True)
     if args.memory:
         print("\npeak RSS (GiB, fresh process, 3 steps):")
-        for m, aug, h, w in configs:
+        for m, aug, h, w, _ in configs:
             jax_rss = peak_rss("jax", m, aug, h, w)
             jax_gib = jax_rss["maxrss_gib"]
             torch_gib = (peak_rss("torch", m, aug, h, w)["maxrss_gib"]

@@ -13,7 +13,7 @@ import os
 import statistics
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -80,6 +80,74 @@ def copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
     return 2 * src.nbytes / best / 1e9
 
 
+def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """This machine's rate on a jitted n x n float32 matmul (2 n^3 FLOP), best of ``repeats``: the
+    practical compute peak that a step's achieved FLOP/s is compared with."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jnp.ones((n, n), jnp.float32)
+    matmul = jax.jit(lambda x: x @ x)
+    jax.block_until_ready(matmul(a))
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(matmul(a))
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best / 1e9
+
+
+def jax_copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
+    """Bandwidth (GB/s, read + written) of a jitted elementwise op on a buffer beyond the caches,
+    with all of XLA's threads: the memory roof of a step."""
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.ones((nbytes // 4,), jnp.float32)
+    scale = jax.jit(lambda v: v * 1.0001)
+    jax.block_until_ready(scale(x))
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(scale(x))
+        best = min(best, time.perf_counter() - start)
+    return 2 * x.nbytes / best / 1e9
+
+
+def compiled_cost(compiled) -> tuple[float, float]:
+    """(FLOPs, bytes accessed) of a compiled JAX program from XLA's cost analysis (NaN if absent)."""
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):  # older jax: one dict per program
+        cost = cost[0] if cost else {}
+    cost = cost or {}
+    return float(cost.get("flops", math.nan)), float(cost.get("bytes accessed", math.nan))
+
+
+def count_conv_flops(jaxpr) -> float:
+    """FLOPs of every convolution in a (closed) jaxpr, sub-jaxprs included, counted from the shapes:
+    2 x output elements x input features per group x kernel window (a hand count of what the
+    networks and their gradients convolve; zeros of dilated inputs count, as for XLA)."""
+    import jax
+
+    total = 0.0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "conv_general_dilated":
+            lhs, rhs = (v.aval for v in eqn.invars)
+            out = eqn.outvars[0].aval
+            dn = eqn.params["dimension_numbers"]
+            rhs_spec = dn.rhs_spec  # (out feature, in feature, spatial...)
+            in_features = rhs.shape[rhs_spec[1]]
+            window = math.prod(rhs.shape[d] for d in rhs_spec[2:])
+            total += 2.0 * math.prod(out.shape) * in_features * window
+        for param in eqn.params.values():
+            for sub in (param if isinstance(param, (list, tuple)) else (param,)):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    total += count_conv_flops(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    total += count_conv_flops(sub)
+    return total
+
+
 def bandwidth_floor_ms(nbytes: float, bandwidth_gbs: float) -> float:
     """Time to move ``nbytes`` (read + written) at ``bandwidth_gbs``: no kernel can beat it."""
     return nbytes / (bandwidth_gbs * 1e9) * 1e3
@@ -95,6 +163,7 @@ class Row:
     reference_ms: float = math.nan
     floor_ms: float = math.nan
     reference: str = ""
+    extra: dict = field(default_factory=dict)  # e.g. FLOPs, bytes, fractions of the machine's peaks
 
     @property
     def ratio(self) -> float:
@@ -105,6 +174,7 @@ class Row:
     def as_json(self) -> dict:
         """Row as a JSON object with at least name, shape, hrjax_ms, reference_ms, ratio."""
         out = asdict(self)
+        out.update(out.pop("extra"))
         out["ratio"] = self.ratio
         # JSON has no NaN: missing numbers become null.
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}

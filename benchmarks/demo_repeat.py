@@ -21,7 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = {"augmentation_on": [], "augmentation_off": ["augment.enabled=false"]}
+VARIANTS = {
+    "augmentation_on": [],
+    "augmentation_off": ["augment.enabled=false"],
+    # further variants, run with --variants (not part of the default comparison)
+    "augmentation_half": ["augment.probability=0.5"],  # the official code's --aug-prob 0.5
+    "augmentation_bn_no_update": ["augment.posenet_batchnorm=batch_no_update"],
+}
+DEFAULT_VARIANTS = ("augmentation_on", "augmentation_off")
 KEYS = ("abs_rel", "a1", "rpe_trans", "rpe_rot", "snippet_ate")
 
 
@@ -70,7 +77,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--minutes", type=float, default=10.0)
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(DEFAULT_VARIANTS))
     parser.add_argument("--out", default="docs/results/demo")
     args = parser.parse_args(argv)
     out = Path(args.out).absolute()

@@ -62,6 +62,18 @@ ROWS = {row.name: row for row in [
         "before (absolute units), with the official code's alpha_2 = 0.5 and alpha_3 = 0.1"),
     Row("relative_start_500", ("augment.start_step=500", *TEXT), "relative units, augmentation from step 500"),
     Row("relative_start_1000", ("augment.start_step=1000", *TEXT), "relative units, augmentation from step 1000"),
+    Row("code_weights_fixed_w", ("loss.geometry_weight=0.5", "loss.smoothness_weight=0.1",
+                                 "loss.learn_augment_weights=false"),
+        "the new defaults with w_t and w_q fixed at their initial values (no uncertainty weighting)"),
+    Row("code_weights_bn_no_update", ("loss.geometry_weight=0.5", "loss.smoothness_weight=0.1",
+                                      "augment.posenet_batchnorm=batch_no_update"),
+        "the new defaults; augmented pairs normalised by their own statistics but not updating the "
+        "running ones that evaluation uses"),
+    Row("code_weights_alpha4_1", ("loss.geometry_weight=0.5", "loss.smoothness_weight=0.1", "loss.augment_weight=1.0"),
+        "the new defaults with alpha_4 = 1 (official code)"),
+    Row("code_weights_start_half", ("loss.geometry_weight=0.5", "loss.smoothness_weight=0.1",
+                                    "augment.start_fraction=0.5"),
+        "the new defaults with augmentation from halfway (official code)"),
     Row("relative_fixed_w_bn_running", ("loss.learn_augment_weights=false", "augment.posenet_batchnorm=running", *TEXT),
         "relative units, w_t and w_q fixed, running BatchNorm statistics for the augmented pairs"),
 ]}

@@ -92,7 +92,7 @@ def world_overrides(world: str, out: Path) -> list[str]:
 def kitti06_baselines(out: Path) -> dict[str, dict]:
     """Zero motion and constant velocity along the optical axis on the kitti06 frames."""
     from hrjax.data import make_frame_reader
-    from hrjax.inference import identity_trajectory, trajectory_metrics
+    from hrjax.eval.odometry import identity_trajectory, trajectory_metrics
 
     reader = make_frame_reader("kitti_odom", stage_kitti06(out), 64, 192, sequence="06")
     gt = np.asarray(reader.poses)
@@ -208,7 +208,7 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
             f"{pose[k]:.4f}" if k in pose else "-" for k in keys) + " |")
     pairs = [(a, b) for a, b in compare if a in table and b in table]
     if pairs:
-        lines += ["", f"Differences (second minus first) and whether they exceed two standard errors:", "",
+        lines += ["", "Differences (second minus first) and whether they exceed two standard errors:", "",
                   "| step | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
         for a, b in pairs:
             cells = []

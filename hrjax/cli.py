@@ -1,8 +1,9 @@
 """The ``hrjax`` command line.
 
 Each subcommand lives in its own module under ``hrjax.commands`` and defines
-``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported
-only when their subcommand runs, so ``hrjax --help`` stays fast and does not import JAX.
+``add_arguments(parser)`` and ``run(args) -> int``; its one-line help is in ``COMMANDS`` here.
+Modules are imported only when their subcommand runs, so ``hrjax --help`` stays fast and does
+not import JAX.
 """
 
 from __future__ import annotations
@@ -63,6 +64,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         module = _load(command)
         module.add_arguments(subparsers[command])
         args = parser.parse_args(argv)
+        if command in ("demo", "train", "predict") or getattr(args, "checkpoint", None):
+            from hrjax.compilation_cache import enable
+
+            enable()  # restarts, resumes and predictions load the compiled programs
         return int(module.run(args) or 0)
     except HrjaxError as err:
         if debug:

@@ -67,6 +67,10 @@ class LossConfig:
     # is the global pooling only with equal counts) unless the objective is given the data axis
     # (objective.losses_from_predictions' axis_name).
     batch_reduction: str = "per_example"
+    # How a coarse scale reaches full resolution: "bilinear_disparity" (Monodepth2: the disparity
+    # upsampled bilinearly, then inverted) or "nearest_depth" (official code: inverted at its own
+    # scale, then upsampled by nearest neighbour).
+    depth_upsampling: str = "bilinear_disparity"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,8 +96,9 @@ class AugmentConfig:
     inpaint_radius: int = 3
     filler: str = "telea"  # "telea" (OpenCV, host) or "diffuse" (pure JAX)
     # BatchNorm of the PoseNets on the augmented pairs: "batch" (their own batch statistics, and
-    # the running statistics updated with them) or "running" (the running statistics of the
-    # real pairs, not updated by the augmented ones).
+    # the running statistics updated with them), "running" (the running statistics of the
+    # real pairs, not updated by the augmented ones) or "batch_no_update" (their own batch
+    # statistics, but the running statistics that evaluation uses come from the real pairs only).
     posenet_batchnorm: str = "batch"
 
 
@@ -169,17 +174,24 @@ class Config:
         return validate(dataclasses.replace(self, **sections))
 
 
+# The choices of the string options, here once; the modules that act on them import them.
+COMPOSE_ORDERS = ("consistent", "paper")
+SMOOTHNESS_NORMALIZATIONS = ("max", "min")
+FILLERS = ("telea", "diffuse")
+DATASETS = ("kitti_raw", "kitti_odom", "folder", "synthetic")
+
 _CHOICES = {
-    "loss.compose_order": ("consistent", "paper"),
-    "loss.smoothness_normalization": ("max", "min"),
+    "loss.compose_order": COMPOSE_ORDERS,
+    "loss.smoothness_normalization": SMOOTHNESS_NORMALIZATIONS,
     "loss.auto_mask_error": ("photometric", "l1"),
     "loss.masked_mean_over": ("valid", "valid_and_auto_mask"),
     "loss.loss_images": ("unit", "normalized"),
     "loss.batch_reduction": ("per_example", "pooled"),
-    "augment.filler": ("telea", "diffuse"),
+    "loss.depth_upsampling": ("bilinear_disparity", "nearest_depth"),
+    "augment.filler": FILLERS,
     "augment.translation_units": ("relative", "absolute"),
-    "augment.posenet_batchnorm": ("batch", "running"),
-    "data.dataset": ("synthetic", "kitti_raw", "kitti_odom", "folder"),
+    "augment.posenet_batchnorm": ("batch", "running", "batch_no_update"),
+    "data.dataset": DATASETS,
 }
 
 

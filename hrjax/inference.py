@@ -264,127 +264,12 @@ def predict_sequence(predictor: Predictor, reader, *, keep_depths: bool = True, 
     return SequencePrediction(np.concatenate(depths) if keep_depths else None, T, chain_relative_poses(T))
 
 
-# ----------------------------------------------------------------------------------------------
-# Metrics of short trajectories (the synthetic world's, KITTI snippets)
-
-SHORT_ALIGN_MODES = ("7dof", "scale")
-
-
-def align_trajectory(gt_poses: np.ndarray, pred_poses: np.ndarray, align: str) -> np.ndarray:
-    """The prediction after the best alignment of its positions to the ground truth's.
-
-    "7dof": Umeyama similarity (rotation, translation, scale); "scale": least-squares scale.
-    A prediction that does not move (zero spread) gets the limit of the fit, scale 0: every
-    position at the best constant (the mean for 7dof, the common first position for scale).
-    """
-    from hrjax.eval.odometry import least_squares_scale, umeyama_alignment
-
-    gt_xyz, pred_xyz = gt_poses[:, :3, 3], pred_poses[:, :3, 3]
-    aligned = np.array(pred_poses, np.float64, copy=True)
-    if align == "scale":
-        scale = least_squares_scale(pred_xyz, gt_xyz) if np.sum(pred_xyz**2) > 0 else 0.0
-        aligned[:, :3, 3] = scale * pred_xyz
-        return aligned
-    if np.sum((pred_xyz - pred_xyz.mean(0)) ** 2) == 0.0:
-        aligned[:, :3, 3] = gt_xyz.mean(0)
-        return aligned
-    rot, trans, scale = umeyama_alignment(pred_xyz, gt_xyz, with_scale=True)
-    aligned[:, :3, 3] *= scale
-    similarity = np.eye(4)
-    similarity[:3, :3], similarity[:3, 3] = rot, trans
-    return similarity @ aligned
-
-
-def _chain_xyz(motions: np.ndarray) -> np.ndarray:
-    current, xyz = np.eye(4), [np.zeros(3)]
-    for motion in motions:
-        current = current @ motion
-        xyz.append(current[:3, 3].copy())
-    return np.asarray(xyz)
-
-
-def _snippet_ate(gt: np.ndarray, pred: np.ndarray, track_length: int = 5) -> tuple[float, float]:
-    """SfMLearner's 5-frame ATE (as hrjax.eval.snippet_ate), with the scale-0 limit for snippets
-    whose prediction does not move."""
-    from hrjax.eval.odometry import snippet_ate
-
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean, std = snippet_ate(gt, pred, track_length)
-    if np.isfinite(mean):
-        return mean, std
-    inv = np.linalg.inv
-    gt_m = inv(inv(gt[:-1]) @ gt[1:])
-    pred_m = inv(inv(pred[:-1]) @ pred[1:])
-    errors = []
-    for i in range(len(gt) - 1):
-        g = _chain_xyz(gt_m[i : i + track_length - 1])
-        p = _chain_xyz(pred_m[i : i + track_length - 1])
-        p = p + (g[0] - p[0])
-        denominator = np.sum(p**2)
-        scale = np.sum(g * p) / denominator if denominator > 0 else 0.0
-        errors.append(np.sqrt(np.sum((p * scale - g) ** 2)) / len(g))
-    return float(np.mean(errors)), float(np.std(errors))
-
-
-def trajectory_metrics(gt_poses, pred_poses, align: str = "7dof") -> dict:
-    """ATE and RPE (after ``align``: "7dof" Umeyama with scale, or "scale"), the 5-frame snippet ATE
-    and, when the ground truth covers at least 100 m, KITTI t_rel / r_rel (same alignment).
-
-    Both (N, 4, 4) camera-to-world at the same frames, re-based to their first frame.
-    """
-    from hrjax.eval.odometry import (
-        SEGMENT_LENGTHS,
-        absolute_trajectory_error,
-        evaluate_odometry,
-        rebase,
-        relative_pose_errors,
-        trajectory_distances,
-    )
-
-    if align not in SHORT_ALIGN_MODES:
-        raise HrjaxError(f"unknown alignment {align!r}; choose one of {', '.join(SHORT_ALIGN_MODES)}")
-    gt = np.asarray(gt_poses, np.float64)
-    pred = np.asarray(pred_poses, np.float64)
-    if gt.shape != pred.shape or gt.ndim != 3 or len(gt) < 2:
-        raise HrjaxError(f"trajectory metrics need two (N >= 2, 4, 4) trajectories, got {gt.shape} and {pred.shape}")
-    gt = rebase(gt, gt[0])
-    pred = rebase(pred, pred[0])
-    frames = np.arange(len(gt))
-    aligned = align_trajectory(gt, pred, align)
-    rpe_trans, rpe_rot = relative_pose_errors(gt, aligned, frames)
-    snippet, snippet_std = _snippet_ate(gt, pred)
-    metrics = {
-        "align": align,
-        "num_frames": int(len(gt)),
-        "path_length": float(trajectory_distances(gt[:, :3, 3])[-1]),
-        "ate": absolute_trajectory_error(gt[:, :3, 3], aligned[:, :3, 3]),
-        "rpe_trans": float(np.mean(rpe_trans)),
-        "rpe_rot": float(np.mean(rpe_rot)),
-        "snippet_ate": snippet,
-        "snippet_ate_std": snippet_std,
-    }
-    if metrics["path_length"] > min(SEGMENT_LENGTHS) and np.sum((pred[:, :3, 3] - pred[0, :3, 3]) ** 2) > 0:
-        kitti_align = "7dof" if align == "7dof" else "scale"
-        result = evaluate_odometry(gt, pred, kitti_align)
-        metrics["t_rel"] = result.metrics["t_rel"]
-        metrics["r_rel"] = result.metrics["r_rel"]
-    return metrics
-
-
-def identity_trajectory(num_frames: int) -> np.ndarray:
-    """(N, 4, 4) the zero-motion baseline: the camera never moves."""
-    return np.tile(np.eye(4), (int(num_frames), 1, 1))
-
-
 __all__ = [
     "Predictor",
-    "align_trajectory",
     "SequencePrediction",
     "fresh_predictor",
-    "identity_trajectory",
     "iterate_sequence",
     "load_predictor",
     "predict_sequence",
     "read_run_config",
-    "trajectory_metrics",
 ]

@@ -14,15 +14,16 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from hrjax import kernels
+from hrjax.config import SMOOTHNESS_NORMALIZATIONS
 from hrjax.errors import HrjaxError
 from hrjax.geometry import inverse_warp
 from hrjax.jax_util import jax_values
+from hrjax.kernels import dispatch
 
 # SSIM stabilisers for images in [0, 1] (Wang et al. 2004 with L = 1; Monodepth2, SC-SfMLearner).
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
-SMOOTHNESS_NORMALIZATIONS = ("max", "min")
 
 # The official code's losses see its data transform's output (custom_transforms.Normalize with
 # mean 0.45 and std 0.225 in every channel): loss.loss_images="normalized". The same constants
@@ -82,38 +83,18 @@ def _photometric_error_xla(
     return l1_weight * l1 + (1.0 - l1_weight) * structure
 
 
-def _photometric_error_cpu(a, b, l1_weight):
-    return kernels.ops.photometric_error(a, b, l1_weight)
+@functools.cache
+def _photometric_error_kernels(l1_weight: float):
+    """``(a, b) -> sigma``: the C++ kernels where this lowers for CPU, the pure-JAX error elsewhere."""
+    def backward_xla(a, b, cotangent):
+        return jax.vjp(lambda a, b: _photometric_error_xla(a, b, l1_weight), a, b)[1](cotangent)
 
-
-def _photometric_error_grads_cpu(a, b, cotangent, l1_weight):
-    return kernels.ops.photometric_error_grads(a, b, cotangent, l1_weight)
-
-
-def _photometric_error_grads_xla(a, b, cotangent, l1_weight):
-    return jax.vjp(lambda a, b: _photometric_error_xla(a, b, l1_weight), a, b)[1](cotangent)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _photometric_error_kernels(a: jax.Array, b: jax.Array, l1_weight: float) -> jax.Array:
-    """The C++ kernels where this lowers for CPU, the pure-JAX error elsewhere."""
-    return jax.lax.platform_dependent(
-        a, b, cpu=functools.partial(_photometric_error_cpu, l1_weight=l1_weight),
-        default=functools.partial(_photometric_error_xla, l1_weight=l1_weight))
-
-
-def _photometric_error_kernels_fwd(a, b, l1_weight):
-    return _photometric_error_kernels(a, b, l1_weight), (a, b)
-
-
-def _photometric_error_kernels_bwd(l1_weight, residuals, cotangent):
-    a, b = residuals
-    return jax.lax.platform_dependent(
-        a, b, cotangent, cpu=functools.partial(_photometric_error_grads_cpu, l1_weight=l1_weight),
-        default=functools.partial(_photometric_error_grads_xla, l1_weight=l1_weight))
-
-
-_photometric_error_kernels.defvjp(_photometric_error_kernels_fwd, _photometric_error_kernels_bwd)
+    return dispatch.custom_vjp_op(
+        functools.partial(kernels.ops.photometric_error, l1_weight=l1_weight),
+        functools.partial(_photometric_error_xla, l1_weight=l1_weight),
+        functools.partial(kernels.ops.photometric_error_grads, l1_weight=l1_weight),
+        backward_xla,
+    )
 
 
 def photometric_error(
@@ -142,7 +123,7 @@ def photometric_error(
     if kernels.use_cpu_kernels(implementation, a.dtype) and min(a.shape[-3:-1]) >= 2:
         shape = jnp.broadcast_shapes(a.shape, b.shape)
         a, b = jnp.broadcast_to(a, shape), jnp.broadcast_to(b, shape)
-        error = _photometric_error_kernels(*jax_values(a, b), float(l1_weight))
+        error = _photometric_error_kernels(float(l1_weight))(*jax_values(a, b))
         if clip_l1:
             excess = jnp.maximum(jnp.abs(a - b) - 1.0, 0.0)
             error = error - l1_weight * jnp.mean(excess, axis=-1)

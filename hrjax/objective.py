@@ -34,6 +34,18 @@ from hrjax.refinement import refine_poses
 DIRECTIONS = ("fwd", "bwd")
 
 
+def example_keys(key: jax.Array, batch: Mapping) -> jax.Array:
+    """(b,) keys, one per example of this shard: ``fold_in(key, global example index)``, the index
+    being ``batch["example_index"]`` (added by the train step).
+
+    The same example gets the same key on 1 or N devices (unlike ``split(key, b)`` per shard).
+    ``key``: a typed key or raw key data.
+    """
+    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(batch["example_index"])
+
+
 def upsample(maps: ArrayLike, height: int, width: int) -> jax.Array:
     """(B, h, w) -> (B, height, width), bilinear, half-pixel centres (torch align_corners=False)."""
     maps = jnp.asarray(maps)
@@ -42,14 +54,29 @@ def upsample(maps: ArrayLike, height: int, width: int) -> jax.Array:
     return jax.image.resize(maps, maps.shape[:-2] + (height, width), method="linear")
 
 
+def upsample_nearest(maps: ArrayLike, height: int, width: int) -> jax.Array:
+    """(B, h, w) -> (B, height, width) by nearest neighbour (torch's ``mode="nearest"``: source
+    pixel floor(i * h / height)); an integer factor repeats each pixel."""
+    maps = jnp.asarray(maps)
+    h, w = maps.shape[-2:]
+    if (h, w) == (height, width):
+        return maps
+    rows = (jnp.arange(height) * h) // height
+    cols = (jnp.arange(width) * w) // width
+    return maps[..., rows[:, None], cols[None, :]]
+
+
 def predict_depths(
-    depth_net, target: ArrayLike, reference: ArrayLike, num_scales: int = 4
+    depth_net, target: ArrayLike, reference: ArrayLike, num_scales: int = 4,
+    upsampling: str = "bilinear_disparity",
 ) -> tuple[list[jax.Array], list[jax.Array]]:
     """Full-resolution depths of both frames at the ``num_scales`` finest scales.
 
     The DepthNet runs once on the (2B, H, W, 3) concatenation [target; reference], so in training
     mode its BatchNorm statistics are those of both frames together (one running-statistics
-    update per step). Every disparity is upsampled to (H, W) before depth = 1 / disparity.
+    update per step). ``upsampling`` (``loss.depth_upsampling``): "bilinear_disparity" upsamples
+    every disparity to (H, W) before depth = 1 / disparity; "nearest_depth" inverts at the
+    coarse scale and repeats pixels, as the official code does.
 
     Returns:
       (tgt_depths, ref_depths): two lists of ``num_scales`` (B, H, W) depths, finest first.
@@ -62,7 +89,10 @@ def predict_depths(
         raise HrjaxError(
             f"loss.num_scales is {num_scales} but the DepthNet returns {len(disparities)} scales"
         )
-    depths = [1.0 / upsample(disp, H, W) for disp in disparities[:num_scales]]
+    if upsampling == "nearest_depth":
+        depths = [upsample_nearest(1.0 / disp, H, W) for disp in disparities[:num_scales]]
+    else:
+        depths = [1.0 / upsample(disp, H, W) for disp in disparities[:num_scales]]
     return [d[:B] for d in depths], [d[B:] for d in depths]
 
 
@@ -171,8 +201,8 @@ def losses_from_predictions(
     depths_tgt = [jnp.concatenate([t, r], axis=0) for t, r in zip(tgt_depths, ref_depths)]
     depths_ref = [jnp.concatenate([r, t], axis=0) for t, r in zip(tgt_depths, ref_depths)]
 
-    # Every (level, scale) pair in one vmapped call (a graph 8x smaller than a Python loop, which
-    # dominates compile time); stop_D is applied per level before stacking.
+    # Every (level, scale) pair in one vmapped call (a much smaller graph than a Python loop,
+    # and the graph's size dominates compile time); stop_D is applied per level before stacking.
     combos = [(m, n) for m in range(num_levels) for n in range(len(tgt_depths))]
     stacked_tgt, stacked_ref, stacked_poses = [], [], []
     for m, n in combos:
@@ -274,7 +304,7 @@ def _predict_and_score(
     reference = jnp.asarray(batch["reference"])
     K = jnp.asarray(batch["K"], target.dtype)
     tgt_depths, ref_depths = predict_depths(
-        model.depth_net, target, reference, loss_config.num_scales
+        model.depth_net, target, reference, loss_config.num_scales, loss_config.depth_upsampling
     )
     poses_fwd, poses_bwd = predict_poses(
         model.pose_nets,
@@ -341,9 +371,7 @@ def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step)
     if "example_index" in batch:
         # One key per example from its global index (added by the train step), so N devices
         # draw the poses one device would; the gate's coin stays shared by the whole batch.
-        if not jnp.issubdtype(aug_key.dtype, jax.dtypes.prng_key):
-            aug_key = jax.random.wrap_key_data(aug_key)
-        aug_key = jax.vmap(lambda i: jax.random.fold_in(aug_key, i))(batch["example_index"])
+        aug_key = example_keys(aug_key, batch)
     graphdef, pose_state = nnx.split(model.pose_nets)
     w_t, w_q = model.w_t[...], model.w_q[...]
     if not config.loss.learn_augment_weights:
@@ -366,7 +394,8 @@ def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step)
         return jax.tree.map(lambda v: v + anchor.astype(v.dtype), tree)
 
     def run(pose_state, w_t, w_q, image, depth, K, key):
-        pose_nets = nnx.merge(graphdef, pose_state)
+        # A copy: the model's own Variables change only through the nnx.update below.
+        pose_nets = nnx.merge(graphdef, pose_state, copy=True)
         if augment_config.posenet_batchnorm == "running":
             pose_nets.eval()  # the real pairs' statistics; the augmented ones leave them alone
         loss, terms = augment.augmentation_loss(
@@ -391,7 +420,8 @@ def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step)
         active = augment.augmentation_gate(gate_key, step, augment_config, start_step)
         (loss, terms), new_state = jax.lax.cond(active, run, skip, *args)
         active = active.astype(loss.dtype)
-    nnx.update(model.pose_nets, new_state)
+    if augment_config.posenet_batchnorm != "batch_no_update":
+        nnx.update(model.pose_nets, new_state)  # the running statistics (parameters are unchanged)
     named = {k if k.startswith("aug/") else f"aug/{k}": v for k, v in terms.items()}
     return loss, active, named
 

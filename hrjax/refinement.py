@@ -7,12 +7,12 @@ from collections.abc import Callable, Sequence
 import jax
 from jax.typing import ArrayLike
 
+from hrjax.config import COMPOSE_ORDERS
 from hrjax.errors import HrjaxError
 from hrjax.geometry import compose, inverse_warp, pose_vec_to_mat
 
 PoseNetFn = Callable[[jax.Array, jax.Array], jax.Array]
 
-COMPOSE_ORDERS = ("consistent", "paper")
 
 _warp_batch = jax.vmap(lambda image, depth, T, K: inverse_warp(image, depth, T, K)[0])
 

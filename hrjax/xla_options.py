@@ -2,9 +2,8 @@
 
 On CPU, XLA hands every convolution to its YNNPACK library fusion by default. For the paper's
 networks that path was much slower than XLA's Eigen convolutions, above all for kernel gradients
-(the 7x7 stem's: 226 against 28 ms; all convolutions of one train step together: 3.8 against
-2.1 s; ``benchmarks/bench_convs.py``), so hrjax keeps YNNPACK for dots and reductions (which
-it speeds up) and leaves convolutions to Eigen. Only the kernels differ: results agree to float
+(``benchmarks/bench_convs.py``; the numbers are in docs/performance.md), so hrjax keeps YNNPACK
+for dots and reductions (which it speeds up) and leaves convolutions to Eigen. Only the kernels differ: results agree to float
 rounding (they sum in another order).
 
 The options are passed per ``jax.jit`` (``compiler_options=``), not through the process-wide
@@ -77,9 +76,8 @@ def release_host_heap() -> bool:
 
     Compiling a train step leaves a few hundred MB of the compiler's freed working memory in the
     process, which glibc keeps for reuse. The training loop compiles its step ahead and calls
-    this before the first step runs: the peak resident memory of a fresh process running three
-    steps of M = 1 at 128x416 is 2.74 GiB that way, against 3.25 GiB when the first step
-    compiles and runs before the trim.
+    this before the first step runs, so the first step's peak is the step's own
+    (docs/performance.md has the measurement).
     """
     libc = _glibc()
     if libc is None:
@@ -99,9 +97,8 @@ def map_large_allocations(threshold: int = MMAP_THRESHOLD_BYTES) -> bool:
 
     By default glibc raises this threshold to the largest block freed so far (up to 32 MiB), so
     the blocks that each train step allocates and frees stay in the heap, and resident memory
-    creeps up from step to step. The training loop sets 1 MiB before compiling its step: for
-    M = 1 at 128x416, resident memory between steps stays at 1.96 GiB instead of growing from
-    2.21 to 2.35 GiB over three steps, and the peak is 2.28 instead of 2.35 GiB.
+    creeps up from step to step. The training loop sets 1 MiB before compiling its step, and
+    resident memory then stays flat between steps (docs/performance.md).
     """
     libc = _glibc()
     if libc is None:

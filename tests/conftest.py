@@ -13,6 +13,11 @@ import pytest
 if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
     jax.config.update("jax_disable_most_optimizations", True)
 
+# The CLI turns on JAX's persistent compilation cache; tests that call it (in this process or
+# in subprocesses, which inherit this) must not fill the user's cache or load each other's
+# programs. tests/test_compilation_cache.py turns it on in a temporary folder.
+os.environ["HRJAX_COMPILATION_CACHE"] = "0"
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 

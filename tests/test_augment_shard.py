@@ -23,17 +23,16 @@ WORKER = textwrap.dedent(
     from jax.sharding import NamedSharding, PartitionSpec as P
     from hrjax.augment import augmentation_loss
     from hrjax.config import AugmentConfig
-    import test_augment_loss as helpers
+    from _augment_fixtures import bind, init_pose_net, synthetic_batch
 
     assert len(jax.devices()) == 2
     config = AugmentConfig(filler="telea")
-    helpers.B = 4
-    image, depth, K = helpers.batch()
-    params = [helpers.init_pose_net(s) for s in range(2)]
+    image, depth, K = synthetic_batch(4, 24, 40)
+    params = [init_pose_net(s) for s in range(2)]
     key = jax.random.key(5)
 
     def loss_fn(params, w_t, image, depth, K, key):
-        return augmentation_loss(helpers.bind(params), w_t, -2.0, image, depth, K, key, config)
+        return augmentation_loss(bind(params), w_t, -2.0, image, depth, K, key, config)
 
     def global_loss(params, w_t, image, depth, K, key):
         # With check_vma the replicated parameters' cotangents are summed over "data" by the

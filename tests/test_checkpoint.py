@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 
 import jax
 import numpy as np
@@ -157,7 +158,29 @@ def test_train_resume_is_bit_identical(tmp_path):
     assert [line["step"] for line in lines] == list(range(1, 2 * k + 1))
     straight_lines = (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(s)["loss"] for s in straight_lines] == [line["loss"] for line in lines]
-    assert {"step", "loss", "mse", "grad_norm", "steps_per_sec", "skipped"} <= set(lines[-1])
+    assert {"step", "loss", "mse", "grad_norm", "steps_per_sec", "skipped", "data/wait_ms"} <= set(lines[-1])
+    assert all(line["data/wait_ms"] >= 0.0 for line in lines)
+
+
+class SlowPairs(RandomPairs):
+    """A loader that cannot keep up: every example takes at least 0.2 s."""
+
+    def load(self, index: int, flip: bool = False):
+        time.sleep(0.2)
+        return super().load(index, flip)
+
+
+def test_a_slow_loader_shows_as_data_wait(tmp_path):
+    """With one thread, a batch of 4 takes at least 0.8 s to load, far more than the tiny step:
+    the loop waits for the loader, and metrics.jsonl says so."""
+    config = tiny_config(8)
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, num_threads=1))
+    run(config, tmp_path, SlowPairs())
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    # The two batches prefetched during compilation may be ready; from step 4 on every step
+    # waits for a batch that the single thread is still loading. Step 8 fetches none.
+    waits = [line["data/wait_ms"] for line in lines[3:7]]
+    assert min(waits) > 300.0, waits
 
 
 def test_checkpoints_every_n_and_at_exit(tmp_path):

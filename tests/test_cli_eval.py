@@ -132,3 +132,40 @@ def test_evaluate_depth_count_mismatch(tmp_path, capsys):
     np.save(tmp_path / "pred.npy", np.ones((2, 8, 8), np.float32))
     rc = main(["evaluate-depth", "--gt", str(tmp_path / "gt.npz"), "--pred", str(tmp_path / "pred.npy")])
     assert rc == 2 and "2 predictions for 3 ground-truth maps" in capsys.readouterr().err
+
+
+def test_evaluate_pose_short_drive_reports_what_it_can(pose_files, tmp_path, capsys):
+    folder, gt, *_ = pose_files
+    # frames 10..49 of the 400-frame drive: 39 m, shorter than the 100 m segments
+    keep = np.arange(10, 50)
+    scaled = gt[keep].copy()
+    scaled[:, :3, 3] *= 0.3  # monocular: the right motion at another scale
+    save_trajectory(folder / "short.txt", scaled, frame_indices=keep)
+    out = tmp_path / "short.json"
+    assert main(["evaluate-pose", "--gt", str(folder / "gt.txt"), "--pred", str(folder / "short.txt"),
+                 "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "skipped t_rel, r_rel: the ground truth covers 39.0 m, the shortest KITTI segment is 100 m" in printed
+    assert "alignment: 7dof (--align none" in printed
+    report = json.loads(out.read_text())
+    assert report["num_frames"] == 40 and "t_rel" not in report
+    for key in ("ate", "rpe_trans", "rpe_rot", "snippet_ate"):
+        assert abs(report[key]) < 1e-6, key
+
+
+def test_evaluate_pose_short_real_drive_constant_velocity(kitti_samples, tmp_path, capsys):
+    """The 51 frames of KITTI 06 against driving straight along the optical axis at constant speed."""
+    gt_file = kitti_samples / "kitti_odometry/poses/06.txt"
+    num = len(gt_file.read_text().split("\n")) - (gt_file.read_text().endswith("\n"))
+    forward = np.tile(np.eye(4), (num, 1, 1))
+    forward[:, 2, 3] = np.arange(num)
+    save_trajectory(tmp_path / "forward.txt", forward)
+    out = tmp_path / "f.json"
+    assert main(["evaluate-pose", "--gt", str(gt_file), "--pred", str(tmp_path / "forward.txt"),
+                 "--json", str(out)]) == 0
+    assert "skipped t_rel, r_rel: the ground truth covers 59.9 m" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    # the issue's figures for this baseline, measured independently: ATE 0.057 m, RPE 0.026 m / 0.08 deg
+    assert report["ate"] == pytest.approx(0.057, abs=0.0015)
+    assert report["rpe_trans"] == pytest.approx(0.026, abs=0.0015)
+    assert report["rpe_rot"] == pytest.approx(0.08, abs=0.005)

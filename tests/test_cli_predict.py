@@ -17,7 +17,8 @@ from hrjax.data.synthetic import write_dataset
 from hrjax.eval import depth_metrics, mean_depth_metrics
 from hrjax.eval.odometry import chain_relative_poses
 from hrjax.eval.trajectory_io import load_trajectory
-from hrjax.inference import load_predictor, trajectory_metrics
+from hrjax.eval.odometry import trajectory_metrics
+from hrjax.inference import load_predictor
 from hrjax.train.checkpoint import Checkpointer, write_config
 from hrjax.train.state import create_train_state
 

@@ -19,7 +19,7 @@ from jax.test_util import check_grads
 
 from hrjax import kernels
 from hrjax.geometry import MIN_DEPTH, bilinear_sample, forward_warp, inverse_warp, pose_vec_to_mat, reproject
-from test_inverse_warp import np_bilinear
+from _references import np_bilinear
 
 pytestmark = pytest.mark.skipif(
     kernels.compiler() is None, reason="no C++ compiler: the kernels cannot be built"

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 
 import cv2
-import jax
 import numpy as np
 import pytest
 
@@ -93,3 +92,24 @@ def test_demo_errors_are_one_line(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     assert main(["demo", "--workdir", str(tmp_path / "file"), "--set", *TOY]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_a_time_budget_shows_as_time_not_as_a_days_long_step_eta(capsys):
+    import time
+
+    from hrjax.train.loop import _ProgressBar
+
+    started = time.perf_counter() - 30.0  # 30 s of the budget went to compiling
+    with _ProgressBar(0, 1_000_000, 600.0, started) as bar:
+        for step in range(1, 4):
+            bar.step(step)
+        time.sleep(2.0)  # an evaluation: outside the budget
+        bar.pause(2.0)
+        bar.step(4)
+        bar.set_postfix({"loss": "0.5"})
+    err = capsys.readouterr().err
+    last = err.strip().split("\r")[-1]
+    assert "/600 s" in last and "step=4" in last and "loss=0.5" in last, last
+    assert "1000000" not in err
+    seconds = float(last.split("|")[2].split("/")[0])
+    assert 30.0 <= seconds < 31.9  # the compile time counts, the evaluation does not

@@ -7,6 +7,7 @@ import pytest
 
 from hrjax.errors import HrjaxError
 from hrjax.eval.odometry import (
+    ALIGN_MODES,
     SEGMENT_LENGTHS,
     chain_relative_poses,
     evaluate_odometry,
@@ -292,3 +293,24 @@ def test_orb_slam_matches_evo_ape(kitti_samples):
     # kitti-odom-eval re-bases first; ORB's first rotation has 0.99999994 on its diagonal, so
     # inv(first pose) stretches the positions by ~6e-8 (3e-5 m at 500 m)
     assert odometry_errors(gt, pred, "6dof")["ate"] == pytest.approx(evo_rmse, rel=1e-5)
+
+
+@pytest.mark.parametrize("align", ALIGN_MODES)
+def test_a_prediction_that_does_not_move_gets_the_scale_zero_limit(align):
+    """Zero motion (a collapsed PoseNet, the baseline) is scored, not turned into NaN."""
+    yaw = 0.003
+    motion = np.eye(4)
+    motion[:3, :3] = [[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]
+    motion[2, 3] = 1.0
+    gt = chain_relative_poses(np.tile(motion, (150, 1, 1)))
+    still = np.tile(np.eye(4), (151, 1, 1))
+    result = evaluate_odometry(gt, still, align)
+    assert all(np.isfinite(v) for v in result.metrics.values())
+    xyz = gt[:, :3, 3]
+    if align in ("7dof", "6dof"):  # the best constant position is the mean
+        expected = np.sqrt(np.mean(np.sum((xyz - xyz.mean(0)) ** 2, axis=1)))
+    else:  # every position stays at the origin (frame 0's position after re-basing)
+        expected = np.sqrt(np.mean(np.sum(xyz**2, axis=1)))
+    assert result.metrics["ate"] == pytest.approx(expected, rel=1e-12)
+    # standing still: a segment's error is its whole ground-truth motion, chord over nominal length
+    assert 95.0 < result.metrics["t_rel"] < 102.0

@@ -9,18 +9,14 @@ import jax
 import numpy as np
 import pytest
 
-from hrjax.config import load_config, to_dict
+from hrjax.config import load_config
 from hrjax.errors import HrjaxError
-from hrjax.eval.odometry import chain_relative_poses
+from hrjax.eval.odometry import align_prediction, chain_relative_poses, identity_trajectory, trajectory_metrics
 from hrjax.inference import (
-    Predictor,
-    align_trajectory,
-    identity_trajectory,
     iterate_sequence,
     load_predictor,
     predict_sequence,
     read_run_config,
-    trajectory_metrics,
 )
 from hrjax.refinement import refine_poses
 from hrjax.train.checkpoint import Checkpointer, flatten_state, write_config
@@ -235,7 +231,7 @@ def test_long_drives_get_kitti_segment_errors():
     scaled[:, :3, 3] *= 3.0
     m = trajectory_metrics(gt, scaled, "7dof")
     assert m["path_length"] > 100 and m["t_rel"] < 1e-6 and m["r_rel"] < 1e-4
-    aligned = align_trajectory(gt, scaled, "7dof")
+    aligned = align_prediction(gt, scaled, "7dof")
     np.testing.assert_allclose(aligned[:, :3, 3], gt[:, :3, 3], atol=1e-9)
     with pytest.raises(HrjaxError, match="unknown alignment"):
         trajectory_metrics(gt, scaled, "6dof")

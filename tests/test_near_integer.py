@@ -17,7 +17,7 @@ import contextlib
 import jax
 import jax.numpy as jnp
 import numpy as np
-from test_inverse_warp import np_bilinear, np_inverse_warp
+from _references import np_bilinear, np_inverse_warp
 
 from hrjax.geometry import MIN_DEPTH, bilinear_sample, forward_warp, inverse_warp, pose_vec_to_mat
 

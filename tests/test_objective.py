@@ -97,6 +97,26 @@ def test_predict_depths_runs_one_concatenated_batch_and_inverts():
         np.testing.assert_allclose(np.asarray(ref_depths[s]), 1.0 / (0.7 * (s + 1)), rtol=1e-6)
 
 
+def test_nearest_depth_upsampling_inverts_first_and_repeats_pixels():
+    """The official code's order: depth = 1 / disparity at the coarse scale, then each pixel
+    repeated (torch's nearest: source floor(i * h / H)); bilinear disparity differs between pixels."""
+    rng = np.random.default_rng(3)
+    B, H, W = 2, 8, 16
+    disps = [rng.uniform(0.1, 1.0, (2 * B, H >> s, W >> s)).astype(np.float32) for s in range(3)]
+    images = jnp.zeros((B, H, W, 3))
+    tgt, ref = objective.predict_depths(lambda x: tuple(map(jnp.asarray, disps)), images, images, 3,
+                                        upsampling="nearest_depth")
+    for s in range(3):
+        expected = np.repeat(np.repeat(1.0 / disps[s], 1 << s, axis=1), 1 << s, axis=2)
+        np.testing.assert_allclose(np.asarray(tgt[s]), expected[:B], rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(ref[s]), expected[B:], rtol=1e-6)
+    # a non-integer factor: torch's index rule
+    up = np.asarray(objective.upsample_nearest(jnp.arange(3.0)[None, None, :] * jnp.ones((1, 2, 1)), 2, 7))
+    np.testing.assert_array_equal(up[0, 0], [0, 0, 0, 1, 1, 2, 2])  # floor(i * 3 / 7)
+    bilinear, _ = objective.predict_depths(lambda x: tuple(map(jnp.asarray, disps)), images, images, 3)
+    assert not np.allclose(np.asarray(bilinear[1]), np.asarray(tgt[1]))
+
+
 def test_predict_poses_runs_the_swapped_pair_with_its_own_depth():
     _, _, _, _, batch = random_inputs(seed=1)
     target, reference, K = batch["target"], batch["reference"], batch["K"]
@@ -538,19 +558,25 @@ def test_diagnostics_show_a_flat_depth_and_the_relative_motion():
 
 def test_augmented_pairs_can_leave_the_posenet_statistics_alone(small_batch):
     """augment.posenet_batchnorm="running": the augmented chain normalises with the running
-    statistics and leaves them as the real pairs left them; "batch" updates them once more."""
+    statistics and leaves them as the real pairs left them; "batch" updates them once more;
+    "batch_no_update" normalises with the batch's statistics (another loss than "running") and
+    leaves the running ones alone."""
     model = StandInModel(nnx.Rngs(5))
     model.train()
     graphdef, state = nnx.split(model)
     fn = jax.jit(run_total_loss, static_argnums=(0, 3))
     key = jax.random.key(6)
-    stats = {}
+    stats, terms = {}, {}
     for name, augment in (("off", AugmentConfig(enabled=False)),
                           ("running", AugmentConfig(filler="diffuse", posenet_batchnorm="running")),
-                          ("batch", AugmentConfig(filler="diffuse", posenet_batchnorm="batch"))):
-        _, terms, _, stats[name] = fn(graphdef, state, small_batch, Config(augment=augment), key, 0)
-    same = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), stats["off"]["pose_nets"], stats["running"]["pose_nets"])
-    assert all(jax.tree.leaves(same))
+                          ("batch", AugmentConfig(filler="diffuse", posenet_batchnorm="batch")),
+                          ("no_update", AugmentConfig(filler="diffuse", posenet_batchnorm="batch_no_update"))):
+        _, terms[name], _, stats[name] = fn(graphdef, state, small_batch, Config(augment=augment), key, 0)
+    for name in ("running", "no_update"):
+        same = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), stats["off"]["pose_nets"], stats[name]["pose_nets"])
+        assert all(jax.tree.leaves(same)), name
+    assert float(terms["no_update"]["aug/total"]) == float(terms["batch"]["aug/total"])
+    assert float(terms["no_update"]["aug/total"]) != float(terms["running"]["aug/total"])
     moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), stats["off"]["pose_nets"], stats["batch"]["pose_nets"])
     assert any(jax.tree.leaves(moved))
 

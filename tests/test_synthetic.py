@@ -131,7 +131,7 @@ def test_trajectory_moves_about_a_metre_per_frame_with_gentle_turns():
         down = (scene.T_ring_from_world[:3, :3] @ R)[:, :, 1]
         tilt = np.degrees(np.arccos(np.clip(down[:, 1], -1, 1)))
         assert tilt.max() < 2.0 and tilt.max() > 0.05
-    assert S._trajectory_params(0).direction != S._trajectory_params(2).direction
+    assert S.trajectory_params(0).direction != S.trajectory_params(2).direction
 
 
 def test_synthetic_pair_pose_maps_target_points_to_reference():

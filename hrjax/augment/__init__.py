@@ -14,7 +14,6 @@ device. docs/performance.md has the measurements.
 """
 
 from hrjax.augment.holes import (
-    FILLERS,
     compose_fill,
     diffuse_fill,
     dilate,
@@ -37,6 +36,7 @@ from hrjax.augment.loss import (
 )
 from hrjax.augment.sampling import euler_to_matrix, params_to_pose, sample_pose, sample_pose_params
 from hrjax.augment.view import augment_view, augment_view_timed
+from hrjax.config import FILLERS
 
 __all__ = [
     "FILLERS",

@@ -31,13 +31,13 @@ from jax.typing import ArrayLike
 
 from hrjax.kernels.host_callback import host_callback
 
-FILLERS = ("telea", "diffuse")
 
 
 def _window_reduce(x: jax.Array, size: int, op, pad_value) -> jax.Array:
     """``op`` over the ``size`` x ``size`` window around each pixel of the first two axes.
 
-    Separable shifted slices of a padded array: on CPU about 10x faster than reduce_window.
+    Separable shifted slices of a padded array: on CPU far faster than reduce_window
+    (docs/performance.md).
     """
     r = size // 2
     H, W = x.shape[:2]
@@ -161,8 +161,10 @@ def telea_inpaint_host(
 
 
 @functools.cache
+@functools.cache
 def _telea_host(radius: int):
-    # One host function per radius: host_callback keeps one trampoline per function.
+    # One host function per radius: host_callback keeps one trampoline per function and names
+    # it, so a cached train step finds the same function in the next process.
     def host(image, hit, fill):
         return telea_inpaint_host(image, hit, fill, radius)
 
@@ -188,7 +190,8 @@ def telea_fill_timed(
         jax.ShapeDtypeStruct(image.shape, jnp.float32),
         jax.ShapeDtypeStruct((), jnp.float32),
     )
-    painted, elapsed_ms = host_callback(_telea_host(radius), shapes, image, hit, fill)
+    painted, elapsed_ms = host_callback(_telea_host(radius), shapes, image, hit, fill,
+                                        name=f"hrjax.augment.telea_inpaint_host(radius={radius})")
     filled = compose_fill(image, hit, fill, painted.astype(image.dtype))
     return filled, jax.lax.stop_gradient(elapsed_ms)
 

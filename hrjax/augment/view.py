@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from hrjax.augment.holes import FILLERS, diffuse_fill, hole_masks, telea_fill_timed
+from hrjax.augment.holes import diffuse_fill, hole_masks, telea_fill_timed
+from hrjax.config import FILLERS
 from hrjax.geometry import forward_warp
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -30,7 +29,6 @@ import numpy as np
 
 from hrjax.errors import HrjaxError
 
-HELP = "render the synthetic world, train a small model, write a report"
 
 DEFAULT_STEPS = 1_000_000  # the time budget stops training long before this
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -204,7 +202,8 @@ def run(args: argparse.Namespace) -> int:
 
     from hrjax import viz
     from hrjax.eval.heldout import TEST_SEED_OFFSET, depth_scores, heldout_set
-    from hrjax.inference import fresh_predictor, identity_trajectory, load_predictor, trajectory_metrics
+    from hrjax.eval.odometry import identity_trajectory, trajectory_metrics
+    from hrjax.inference import fresh_predictor, load_predictor
     from hrjax.train.loop import METRICS_FILE, ensure_synthetic
 
     print(f"[1/4] rendering the synthetic world into {workdir} "
@@ -293,9 +292,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _similarity_aligned(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """The prediction re-based to the ground truth's first frame, its positions 7-DoF aligned (for plots)."""
-    from hrjax.inference import align_trajectory
+    from hrjax.eval.odometry import align_prediction
 
-    return align_trajectory(np.linalg.inv(gt[0]) @ gt, np.linalg.inv(pred[0]) @ pred, "7dof")
+    return align_prediction(np.linalg.inv(gt[0]) @ gt, np.linalg.inv(pred[0]) @ pred, "7dof")
 
 
 def _print_summary(report: dict) -> None:

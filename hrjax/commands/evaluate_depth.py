@@ -23,8 +23,6 @@ from pathlib import Path
 
 from hrjax.errors import HrjaxError
 
-HELP = "evaluate depth (Eigen protocol) from predictions or a checkpoint"
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hrjax.eval.depth import CROPS, PRED_KINDS

@@ -6,7 +6,8 @@
 With --checkpoint the model of DIR's newest checkpoint predicts the motion of every pair of
 consecutive frames of the sequence (the whole PoseNet chain), the motions are chained into a
 trajectory (frame 0 at the origin) and evaluated against ROOT/poses/XX.txt (or --gt). A drive
-shorter than the shortest KITTI segment (100 m) gets ATE, RPE and the 5-frame ATE only.
+shorter than the shortest KITTI segment (100 m), on either path, gets ATE, RPE and the 5-frame
+ATE, and the report says which KITTI metrics were skipped and why.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ import json
 from pathlib import Path
 
 from hrjax.errors import HrjaxError
-
-HELP = "evaluate trajectories (KITTI t_rel/r_rel, ATE, RPE)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,21 +88,30 @@ def _checkpoint_trajectory(args: argparse.Namespace):
     return gt, prediction.poses, np.arange(total), label
 
 
-def _short_report(args, gt_poses, pred_poses, label: str) -> int:
-    """ATE / RPE / snippet ATE of a drive shorter than the KITTI segments."""
-    from hrjax.inference import trajectory_metrics
+def _short_report(args, gt_poses, pred_poses, frame_indices, label: str) -> int:
+    """What a drive shorter than the KITTI segments gets: ATE, RPE and the 5-frame ATE."""
+    from hrjax.eval.odometry import SHORT_ALIGN_MODES, trajectory_metrics
 
-    align = args.align if args.align in ("7dof", "scale") else "7dof"
-    m = trajectory_metrics(gt_poses, pred_poses, align)
-    print(f"prediction {label} ({m['num_frames']} frames, {m['path_length']:.1f} m: shorter than the "
-          f"100 m KITTI segments, so no t_rel / r_rel)")
-    print(f"alignment: {align}")
+    align = args.align if args.align in SHORT_ALIGN_MODES else "7dof"
+    m = trajectory_metrics(gt_poses, pred_poses, align, frame_indices=frame_indices)
+    print(f"ground truth {args.gt or args.root}, prediction {label} ({m['num_frames']} frames, "
+          f"{m['path_length']:.1f} m)")
+    if align != args.align:
+        print(f"alignment: {align} (--align {args.align} is for the KITTI segments; a short monocular "
+              f"drive is scored after {' or '.join(SHORT_ALIGN_MODES)})")
+    else:
+        print(f"alignment: {align}")
     print(f"  ATE        {m['ate']:.6f} m")
     print(f"  RPE trans  {m['rpe_trans']:.6f} m")
     print(f"  RPE rot    {m['rpe_rot']:.6f} deg")
-    print(f"  5-frame ATE {m['snippet_ate']:.6f} m, std {m['snippet_ate_std']:.6f} m (SfMLearner)")
+    if "snippet_ate" in m:
+        print(f"  5-frame ATE {m['snippet_ate']:.6f} m, std {m['snippet_ate_std']:.6f} m (SfMLearner)")
+    for reason in dict.fromkeys(m.get("skipped", {}).values()):
+        names = [k for k, v in m["skipped"].items() if v == reason]
+        print(f"  skipped {', '.join(names)}: {reason}")
     if args.json:
-        report = dict(m, gt=str(args.gt or args.root), pred=label, checkpoint=str(args.checkpoint))
+        report = dict(m, gt=str(args.gt or args.root), pred=label,
+                      checkpoint=str(args.checkpoint) if args.checkpoint else None)
         _write(args.json, json.dumps(report, indent=2) + "\n")
         print(f"metrics written to {args.json}")
     return 0
@@ -112,13 +120,13 @@ def _short_report(args, gt_poses, pred_poses, label: str) -> int:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from hrjax.eval.odometry import evaluate_odometry, snippet_ate, trajectory_distances
+    from hrjax.eval.odometry import evaluate_odometry, snippet_ate
     from hrjax.eval.trajectory_io import Trajectory, load_trajectory, match_to_ground_truth
 
     if args.checkpoint:
         gt_poses, pred_poses, frame_indices, label = _checkpoint_trajectory(args)
-        if trajectory_distances(gt_poses[frame_indices, :3, 3])[-1] <= 100.0:
-            return _short_report(args, gt_poses[frame_indices], pred_poses, label)
+        if _too_short(gt_poses, frame_indices):
+            return _short_report(args, gt_poses[frame_indices], pred_poses, frame_indices, label)
         gt = Trajectory(gt_poses, np.arange(len(gt_poses)), np.arange(1, len(gt_poses) + 1), False,
                         str(args.gt or args.root))
         pred = Trajectory(pred_poses, frame_indices, frame_indices + 1, True, label)
@@ -129,6 +137,8 @@ def run(args: argparse.Namespace) -> int:
         gt = load_trajectory(args.gt)
         pred = load_trajectory(args.pred)
         frame_indices = match_to_ground_truth(gt, pred)
+        if _too_short(gt.poses, frame_indices):
+            return _short_report(args, gt.poses[frame_indices], pred.poses, frame_indices, args.pred)
     try:
         result = evaluate_odometry(
             gt.poses, pred.poses, args.align, frame_indices=frame_indices, rebase_first=not args.no_rebase
@@ -173,6 +183,15 @@ def run(args: argparse.Namespace) -> int:
             raise HrjaxError(f"{args.plot}: cannot write plot ({err})") from None
         print(f"plot written to {args.plot}")
     return 0
+
+
+def _too_short(gt_poses, frame_indices) -> bool:
+    """Whether the ground truth between the first and last predicted frame is no longer than the
+    shortest KITTI segment, so that no segment can be scored."""
+    from hrjax.eval.odometry import SEGMENT_LENGTHS, trajectory_distances
+
+    span = gt_poses[frame_indices[0] : frame_indices[-1] + 1, :3, 3]
+    return trajectory_distances(span)[-1] <= min(SEGMENT_LENGTHS)
 
 
 def _short(path: str) -> str:

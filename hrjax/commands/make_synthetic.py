@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import time
 
-HELP = "render the synthetic street in KITTI odometry layout"
-
 
 def _positive(text: str) -> int:
     try:

@@ -19,7 +19,6 @@ import numpy as np
 
 from hrjax.errors import HrjaxError
 
-HELP = "predict depth and the trajectory for a folder of frames"
 
 DEPTH_PNG_SCALE = 1000.0  # 16-bit PNG value = depth * 1000 ("millimetres" of the model's units)
 

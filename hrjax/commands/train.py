@@ -16,8 +16,6 @@ import dataclasses
 
 from hrjax.errors import HrjaxError
 
-HELP = "train DepthNet and the PoseNet chain from a config"
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, metavar="FILE",

@@ -31,6 +31,7 @@ def get_config():
             min_mask_elements=10000,
             loss_images="normalized",
             batch_reduction="pooled",
+            depth_upsampling="nearest_depth",
         ),
         augment=dataclasses.replace(
             config.augment, translation=False, start_fraction=0.5

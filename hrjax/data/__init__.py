@@ -10,15 +10,12 @@ from __future__ import annotations
 from dataclasses import fields, replace
 from pathlib import Path
 
-from hrjax.config import DataConfig
-
+from hrjax.config import DATASETS, DataConfig
 from hrjax.data.folder import FolderPairs, folder_frames
 from hrjax.data.kitti_odom import KittiOdometryPairs, odometry_frames, read_depth, read_poses
 from hrjax.data.kitti_raw import KittiRawPairs, raw_split_frames, read_split
 from hrjax.data.sources import FrameReader, PairSource
 from hrjax.errors import HrjaxError
-
-DATASETS = ("kitti_raw", "kitti_odom", "folder", "synthetic")
 
 
 def synthetic_root(data: DataConfig, workdir) -> Path:

@@ -1,7 +1,7 @@
 """Evaluation with the community's protocols (plain float64 NumPy, no JAX).
 
 depth: Eigen-split depth metrics (Monodepth2). odometry: KITTI t_rel / r_rel, ATE, RPE with
-kitti-odom-eval's alignments, and the SfMLearner 5-frame ATE. trajectory_io: KITTI pose files.
+kitti-odom-eval's alignments, and the SfMLearner 5-frame ATE; trajectory_metrics for drives of any length. trajectory_io: KITTI pose files.
 depth_io: KITTI 16-bit depth PNGs, gt_depths.npz, saved predictions. velodyne: ground-truth
 depth from velodyne scans. plots: figures (imported on its own, it loads matplotlib).
 """
@@ -23,12 +23,16 @@ from hrjax.eval.odometry import (
     ALIGN_MODES,
     METRIC_KEYS,
     SEGMENT_LENGTHS,
+    SHORT_ALIGN_MODES,
     OdometryResult,
     SegmentErrors,
+    align_prediction,
     chain_relative_poses,
     evaluate_odometry,
+    identity_trajectory,
     odometry_errors,
     snippet_ate,
+    trajectory_metrics,
     umeyama_alignment,
 )
 from hrjax.eval.trajectory_io import Trajectory, load_trajectory, match_to_ground_truth, save_trajectory
@@ -46,10 +50,12 @@ __all__ = [
     "METRIC_KEYS",
     "METRIC_NAMES",
     "SEGMENT_LENGTHS",
+    "SHORT_ALIGN_MODES",
     "DepthEvaluation",
     "OdometryResult",
     "SegmentErrors",
     "Trajectory",
+    "align_prediction",
     "chain_relative_poses",
     "compute_depth_errors",
     "crop_mask",
@@ -57,6 +63,7 @@ __all__ = [
     "evaluate_depth_pairs",
     "evaluate_odometry",
     "generate_depth_map",
+    "identity_trajectory",
     "generate_depth_map_object",
     "load_gt_depths",
     "load_predictions",
@@ -71,6 +78,7 @@ __all__ = [
     "read_depth_png",
     "save_trajectory",
     "snippet_ate",
+    "trajectory_metrics",
     "umeyama_alignment",
     "valid_mask",
     "write_depth_png",

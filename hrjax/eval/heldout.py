@@ -138,8 +138,7 @@ def evaluate(predictor, heldout: HeldOut) -> tuple[dict, np.ndarray | None, np.n
 
     metrics: ``{"depth": {...}, "pose": {...}}`` with whichever the set has ground truth for.
     """
-    from hrjax.eval.odometry import chain_relative_poses
-    from hrjax.inference import trajectory_metrics
+    from hrjax.eval.odometry import chain_relative_poses, trajectory_metrics
 
     metrics: dict = {}
     depths = trajectory = None

@@ -14,7 +14,9 @@ r_rel and kitti-odom-eval (Zhan et al.) for the alignment modes, ATE and RPE:
 - ATE is the RMSE of the aligned positions; RPE averages the error of the motion between
   frames i and i+1 over the pairs the prediction has (translation in m, rotation in deg).
 
-`snippet_ate` is the 5-frame ATE of SfMLearner / Monodepth2.
+`snippet_ate` is the 5-frame ATE of SfMLearner / Monodepth2; `trajectory_metrics` is what a
+drive of any length gets (ATE, RPE and the 5-frame ATE, plus t_rel / r_rel from 100 m on).
+A prediction that does not move gets the limit of every scale fit (scale 0), not a NaN.
 """
 
 from __future__ import annotations
@@ -122,12 +124,20 @@ def align_prediction(gt_poses: np.ndarray, pred_poses: np.ndarray, align: str) -
     """
     if align not in ALIGN_MODES:
         raise HrjaxError(f"unknown alignment '{align}'; choose one of {', '.join(ALIGN_MODES)}")
-    aligned = pred_poses.copy()
+    aligned = np.array(pred_poses, np.float64, copy=True)
     gt_xyz, pred_xyz = gt_poses[:, :3, 3], pred_poses[:, :3, 3]
     if align == "none":
         return aligned
+    # A prediction that does not move (a collapsed PoseNet, the zero-motion baseline) has no
+    # scale to fit: take the limit of the fit, scale 0, instead of dividing by zero.
     if align == "scale":
-        aligned[:, :3, 3] *= least_squares_scale(pred_xyz, gt_xyz)
+        scale = least_squares_scale(pred_xyz, gt_xyz) if np.sum(pred_xyz**2) > 0 else 0.0
+        aligned[:, :3, 3] = scale * pred_xyz
+        return aligned
+    if np.sum((pred_xyz - pred_xyz.mean(0)) ** 2) == 0.0:
+        # every position at the best constant: the ground truth's mean (the common first
+        # position after re-basing for scale_7dof, whose positions are only scaled)
+        aligned[:, :3, 3] = gt_xyz.mean(0) if align in ("7dof", "6dof") else 0.0 * pred_xyz
         return aligned
     rot, trans, scale = umeyama_alignment(pred_xyz, gt_xyz, with_scale=align != "6dof")
     aligned[:, :3, 3] *= scale
@@ -336,7 +346,8 @@ def _chain_positions(motions: np.ndarray) -> np.ndarray:
 
 def _snippet_rmse(gt_xyz: np.ndarray, pred_xyz: np.ndarray) -> float:
     pred_xyz = pred_xyz + (gt_xyz[0] - pred_xyz[0])
-    scale = np.sum(gt_xyz * pred_xyz) / np.sum(pred_xyz**2)
+    denominator = np.sum(pred_xyz**2)
+    scale = np.sum(gt_xyz * pred_xyz) / denominator if denominator > 0 else 0.0  # the scale-0 limit
     return float(np.sqrt(np.sum((pred_xyz * scale - gt_xyz) ** 2)) / len(gt_xyz))
 
 
@@ -361,3 +372,67 @@ def snippet_ate(gt_poses, pred_poses, track_length: int = 5) -> tuple[float, flo
         for i in range(len(gt) - 1)
     ]
     return float(np.mean(errors)), float(np.std(errors))
+
+
+SHORT_ALIGN_MODES = ("7dof", "scale")
+
+
+def identity_trajectory(num_frames: int) -> np.ndarray:
+    """(N, 4, 4) the zero-motion baseline: the camera never moves."""
+    return np.tile(np.eye(4), (int(num_frames), 1, 1))
+
+
+def trajectory_metrics(gt_poses, pred_poses, align: str = "7dof", *, frame_indices=None) -> dict:
+    """ATE and RPE (after ``align``: "7dof" Umeyama with scale, or "scale"), the 5-frame snippet ATE
+    and, when the ground truth covers more than 100 m, KITTI t_rel / r_rel (same alignment).
+
+    Both (N, 4, 4) camera-to-world at the same frames, ``frame_indices`` (N,) increasing (default
+    0..N-1); re-based to their first frame here. RPE uses the pairs of consecutive frames; the
+    snippet ATE needs every frame (with gaps it is left out and ``skipped`` says so). A monocular
+    trajectory has no scale of its own, hence only the two fits with scale. ``skipped`` maps each
+    metric that could not be computed to the reason.
+    """
+    if align not in SHORT_ALIGN_MODES:
+        raise HrjaxError(f"unknown alignment {align!r}; choose one of {', '.join(SHORT_ALIGN_MODES)}")
+    gt = np.asarray(gt_poses, np.float64)
+    pred = np.asarray(pred_poses, np.float64)
+    if gt.shape != pred.shape or gt.ndim != 3 or len(gt) < 2:
+        raise HrjaxError(f"trajectory metrics need two (N >= 2, 4, 4) trajectories, got {gt.shape} and {pred.shape}")
+    frames = np.arange(len(gt)) if frame_indices is None else np.asarray(frame_indices, np.int64)
+    if frames.shape != (len(gt),) or np.any(np.diff(frames) <= 0):
+        raise HrjaxError(f"frame indices must be {len(gt)} increasing numbers, got shape {frames.shape}")
+    gt = rebase(gt, gt[0])
+    pred = rebase(pred, pred[0])
+    aligned = align_prediction(gt, pred, align)
+    rpe_trans, rpe_rot = relative_pose_errors(gt, aligned, frames)
+    if len(rpe_trans) == 0:
+        raise HrjaxError("the prediction has no two consecutive frames, so RPE is undefined")
+    path_length = float(trajectory_distances(gt[:, :3, 3])[-1])
+    metrics = {
+        "align": align,
+        "num_frames": int(len(gt)),
+        "path_length": path_length,
+        "ate": absolute_trajectory_error(gt[:, :3, 3], aligned[:, :3, 3]),
+        "rpe_trans": float(np.mean(rpe_trans)),
+        "rpe_rot": float(np.mean(rpe_rot)),
+    }
+    skipped = {}
+    if np.all(np.diff(frames) == 1):
+        metrics["snippet_ate"], metrics["snippet_ate_std"] = snippet_ate(gt, pred)
+    else:
+        skipped["snippet_ate"] = "the prediction has gaps; the 5-frame ATE chains consecutive motions"
+    if path_length <= min(SEGMENT_LENGTHS):
+        reason = (f"the ground truth covers {path_length:.1f} m, the shortest KITTI segment is "
+                  f"{min(SEGMENT_LENGTHS):g} m")
+        skipped["t_rel"] = skipped["r_rel"] = reason
+    elif np.sum((pred[:, :3, 3] - pred[0, :3, 3]) ** 2) == 0:
+        skipped["t_rel"] = skipped["r_rel"] = "the prediction does not move"
+    elif "snippet_ate" in skipped:
+        # the segments' path lengths need every ground-truth frame: evaluate_odometry takes them
+        skipped["t_rel"] = skipped["r_rel"] = "the prediction has gaps; use evaluate_odometry with all frames"
+    else:
+        result = evaluate_odometry(gt, pred, align)
+        metrics["t_rel"], metrics["r_rel"] = result.metrics["t_rel"], result.metrics["r_rel"]
+    if skipped:
+        metrics["skipped"] = skipped
+    return metrics

@@ -14,6 +14,7 @@ from jax.typing import ArrayLike
 
 from hrjax import kernels
 from hrjax.jax_util import jax_values
+from hrjax.kernels import dispatch
 
 # Points closer than this (in depth units) count as behind the camera.
 MIN_DEPTH = 1e-3
@@ -89,28 +90,19 @@ def _reproject_xla(depth, T_b_from_a, K):
     return project_xyz(*transform_xyz(T_b_from_a, *backproject_xyz(depth, K)), K)
 
 
-def _reproject_vjp_xla(depth, T_b_from_a, K, g_u, g_v, g_z):
-    return jax.vjp(_reproject_xla, depth, T_b_from_a, K)[1]((g_u, g_v, g_z))
+def _reproject_vjp_xla(depth, T_b_from_a, K, cotangent):
+    return jax.vjp(_reproject_xla, depth, T_b_from_a, K)[1](cotangent)
 
 
-@jax.custom_vjp
-def _reproject_kernels(depth, T_b_from_a, K):
-    return jax.lax.platform_dependent(
-        depth, T_b_from_a, K, cpu=kernels.ops.reproject, default=_reproject_xla
-    )
+def _reproject_vjp_kernels(depth, T_b_from_a, K, cotangent):
+    return kernels.ops.reproject_grad(depth, T_b_from_a, K, *cotangent)
 
 
-def _reproject_kernels_fwd(depth, T_b_from_a, K):
-    return _reproject_kernels(depth, T_b_from_a, K), (depth, T_b_from_a, K)
-
-
-def _reproject_kernels_bwd(residuals, cotangents):
-    return jax.lax.platform_dependent(
-        *residuals, *cotangents, cpu=kernels.ops.reproject_grad, default=_reproject_vjp_xla
-    )
-
-
-_reproject_kernels.defvjp(_reproject_kernels_fwd, _reproject_kernels_bwd)
+# Only where the kernels are used: elsewhere plain autodiff of _reproject_xla, which keeps its
+# intermediates instead of recomputing the forward pass.
+_reproject_kernels = dispatch.custom_vjp_op(
+    kernels.ops.reproject, _reproject_xla, _reproject_vjp_kernels, _reproject_vjp_xla
+)
 
 
 def reproject(

@@ -28,6 +28,7 @@ from jax.typing import ArrayLike
 
 from hrjax import kernels
 from hrjax.geometry.camera import MIN_DEPTH, reproject
+from hrjax.kernels import dispatch
 
 
 def _splat_targets(depth, T_new_from_old, K):
@@ -79,11 +80,7 @@ def _zbuffer_batched(
     """(B, H, W) depth, (B, 4, 4), (B, 3, 3) -> per-pixel winning source index (B, H*W), n at
     holes, and the winning depth (B, H*W), inf at holes. One flat scatter over the batch, or on
     CPU one C++ loop that also projects the points (``hrjax.kernels``) when ``use_kernels``."""
-    if not use_kernels:
-        return _zbuffer_xla_batched(depth, T_new_from_old, K)
-    return jax.lax.platform_dependent(
-        depth, T_new_from_old, K, cpu=kernels.ops.splat_zbuffer, default=_zbuffer_xla_batched
-    )
+    return dispatch.on_cpu(kernels.ops.splat_zbuffer, _zbuffer_xla_batched, use_kernels)(depth, T_new_from_old, K)
 
 
 @functools.cache

@@ -14,6 +14,7 @@ On CPU the sampler and its two backward parts run as C++ kernels (``hrjax.kernel
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +23,7 @@ from jax.typing import ArrayLike
 from hrjax import kernels
 from hrjax.geometry.camera import MIN_DEPTH, reproject
 from hrjax.jax_util import jax_values
+from hrjax.kernels import dispatch
 
 # Slack (pixels) of the validity test at the image border: float32 round-off of the
 # back-projection / projection round trip moves border pixels of an identity warp by ~1e-6 px.
@@ -152,39 +154,17 @@ def _sample_forward_xla(images, u, v):
     return _sample_many_impl(images, u, v)[0]
 
 
-def _sample_forward(use_kernels, images, u, v):
-    if not use_kernels:
-        return _sample_forward_xla(images, u, v)
-    return jax.lax.platform_dependent(
-        images, u, v, cpu=_sample_forward_kernels, default=_sample_forward_xla
-    )
+@functools.cache
+def _sample_many(use_kernels: bool) -> Callable:
+    """``(images, u, v) -> samples``: bilinearly sample each (H, W, C_i) image of the tuple
+    ``images`` at pixel coordinates ``u``, ``v``, with the custom VJP above.
 
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _sample_many(use_kernels: bool, images: tuple, u: jax.Array, v: jax.Array) -> tuple:
-    """Bilinearly sample each (H, W, C_i) image of ``images`` at pixel coordinates ``u``, ``v``.
-
-    ``use_kernels``: call the C++ kernels when this lowers for CPU (``hrjax.kernels``).
+    ``use_kernels``: call the C++ kernels when this lowers for CPU (``hrjax.kernels``). The
+    images are the residuals: re-gathering the windows in the backward pass is cheaper than
+    writing four neighbours per pixel to memory and reading them back.
     """
-    return _sample_forward(use_kernels, images, u, v)
-
-
-def _sample_many_fwd(use_kernels, images, u, v):
-    # The images are the residuals: re-gathering the windows in the backward pass is cheaper
-    # than writing four neighbours per pixel to memory and reading them back.
-    return _sample_forward(use_kernels, images, u, v), (images, u, v)
-
-
-def _sample_many_bwd(use_kernels, residuals, cotangents):
-    images, u, v = residuals
-    if not use_kernels:
-        return _sample_backward_xla(images, u, v, cotangents)
-    return jax.lax.platform_dependent(
-        images, u, v, cotangents, cpu=_sample_backward_kernels, default=_sample_backward_xla
-    )
-
-
-_sample_many.defvjp(_sample_many_fwd, _sample_many_bwd)
+    return dispatch.custom_vjp_op(_sample_forward_kernels, _sample_forward_xla,
+                                  _sample_backward_kernels, _sample_backward_xla, use_kernels)
 
 
 def bilinear_sample(
@@ -201,7 +181,7 @@ def bilinear_sample(
     image = jnp.asarray(image)
     coords = jnp.asarray(coords, dtype=image.dtype)
     use_kernels = kernels.use_cpu_kernels(implementation, image.dtype)
-    return _sample_many(use_kernels, jax_values(image), coords[..., 0], coords[..., 1])[0]
+    return _sample_many(use_kernels)(jax_values(image), coords[..., 0], coords[..., 1])[0]
 
 
 def inverse_warp(
@@ -247,8 +227,8 @@ def inverse_warp(
     valid = valid.astype(ref_image.dtype)
     use_kernels = kernels.use_cpu_kernels(implementation, ref_image.dtype)
     if ref_depth is None:
-        (image,) = _sample_many(use_kernels, jax_values(ref_image), u, v)
+        (image,) = _sample_many(use_kernels)(jax_values(ref_image), u, v)
         return image, valid, projected_depth, None
     ref_depth = jnp.asarray(ref_depth, ref_image.dtype)
-    image, sampled = _sample_many(use_kernels, jax_values(ref_image, ref_depth[..., None]), u, v)
+    image, sampled = _sample_many(use_kernels)(jax_values(ref_image, ref_depth[..., None]), u, v)
     return image, valid, projected_depth, sampled[..., 0]

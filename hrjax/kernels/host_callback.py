@@ -8,13 +8,20 @@ CPU, ``host_callback`` calls the Python function through the ``hrjax_host_callba
 (``host_callback.cc``) with NumPy views of the operands where they are; on GPU and TPU, and on
 CPU when the kernels are unavailable, it is ``jax.pure_callback`` (there device 0 of the CPU is
 idle, so the copy cannot wait on the program).
+
+The compiled program names the function by a key, not by its address (see host_callback.cc):
+with a ``name`` that the caller keeps for the same behaviour, the key is stable across
+processes and a program from JAX's persistent compilation cache calls this process's function;
+without one, the key is random per process, so a cached program can never reach it.
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
+import hashlib
 import math
+import secrets
 import sys
 import traceback
 from collections.abc import Callable
@@ -99,16 +106,40 @@ def ffi_available() -> bool:
     return loader.load() is not None
 
 
-def _ffi_callback(fn, results, *args, vmap_method):
+_NAMED: dict[str, Callable] = {}
+
+
+def stable_key(name: str) -> int:
+    """The int64 key of a named host function: the same in every process."""
+    return int.from_bytes(hashlib.blake2b(name.encode("utf-8"), digest_size=8).digest(), "little", signed=True)
+
+
+@functools.cache
+def _registered_key(fn: Callable, name: str | None) -> int:
+    """Registers ``fn``'s trampoline with the FFI handler (once) and returns its key."""
+    if name is not None:
+        if _NAMED.setdefault(name, fn) is not fn:
+            raise ValueError(f"host_callback: the name {name!r} already stands for {_NAMED[name]!r}, not {fn!r}")
+        key = stable_key(name)
+    else:
+        key = secrets.randbits(63)
     _, address = _trampoline(fn)
+    lib = loader.load()
+    lib.hrjax_register_host_function.argtypes = (ctypes.c_int64, ctypes.c_void_p)
+    lib.hrjax_register_host_function.restype = None
+    lib.hrjax_register_host_function(key, address)
+    return key
+
+
+def _ffi_callback(fn, results, *args, vmap_method, name):
+    key = _registered_key(fn, name)
     flat_results, tree = jax.tree.flatten(results)
-    outputs = jax.ffi.ffi_call(TARGET, tuple(flat_results), vmap_method=vmap_method)(
-        *args, function=np.int64(address)
-    )
+    outputs = jax.ffi.ffi_call(TARGET, tuple(flat_results), vmap_method=vmap_method)(*args, key=np.int64(key))
     return jax.tree.unflatten(tree, pcast_like(list(outputs), args))
 
 
-def host_callback(fn: Callable, result_shape_dtypes, *args, vmap_method: str = "broadcast_all"):
+def host_callback(fn: Callable, result_shape_dtypes, *args, vmap_method: str = "broadcast_all",
+                  name: str | None = None):
     """``jax.pure_callback(fn, result_shape_dtypes, *args, vmap_method=vmap_method)``, safe inside
     programs on several CPU devices.
 
@@ -116,6 +147,9 @@ def host_callback(fn: Callable, result_shape_dtypes, *args, vmap_method: str = "
     ``result_shape_dtypes``' shapes; it must be hashable (a function or ``functools.partial``
     made once: each distinct ``fn`` keeps a small ctypes trampoline for the life of the process).
     An exception in ``fn`` fails the jitted call with its message.
+    ``name``: an identity that stands for the same behaviour in every process (for example
+    "hrjax.augment.telea(radius=3)"), so that programs calling ``fn`` can come from the persistent
+    compilation cache; one ``fn`` per name in a process. None: a key of this process only.
     """
     def fallback(*args):
         outputs = jax.pure_callback(fn, result_shape_dtypes, *args, vmap_method=vmap_method)
@@ -125,6 +159,6 @@ def host_callback(fn: Callable, result_shape_dtypes, *args, vmap_method: str = "
         return fallback(*args)
     return jax.lax.platform_dependent(
         *args,
-        cpu=lambda *a: _ffi_callback(fn, result_shape_dtypes, *a, vmap_method=vmap_method),
+        cpu=lambda *a: _ffi_callback(fn, result_shape_dtypes, *a, vmap_method=vmap_method, name=name),
         default=fallback,
     )

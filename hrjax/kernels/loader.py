@@ -78,7 +78,7 @@ def _user() -> str:
         return getpass.getuser()
 
 
-def _writable_cache_dir() -> Path:
+def writable_cache_dir() -> Path:
     """``cache_dir()``, or a per-user folder in the temporary directory if that is not writable."""
     for candidate in (cache_dir(), Path(tempfile.gettempdir()) / f"hrjax-{_user()}"):
         try:
@@ -100,7 +100,7 @@ def _library_path(cxx: str) -> Path:
                  version.stdout.encode(), " ".join(CXXFLAGS).encode()):
         key.update(part)
         key.update(b"\0")
-    return _writable_cache_dir() / f"hrjax_kernels-{key.hexdigest()[:16]}.so"
+    return writable_cache_dir() / f"hrjax_kernels-{key.hexdigest()[:16]}.so"
 
 
 @contextlib.contextmanager
@@ -128,7 +128,7 @@ def build(cxx: str | None = None) -> Path:
     with _exclusive(path.with_suffix(".lock")):
         if path.exists():  # another process built it while this one waited
             return path
-        # About 10 s, once per machine: say so, or the first warp looks hung.
+        # Seconds, once per machine: say so, or the first warp looks hung.
         print(f"hrjax: compiling the CPU kernels into {path} (once per machine)",
               file=sys.stderr, flush=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".so.tmp")

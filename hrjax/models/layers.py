@@ -75,8 +75,7 @@ def decoder_conv(
 def _normalize(x, mean, var, scale, bias, epsilon: float) -> jax.Array:
     # flax's arithmetic, in its order. Rematerialised: the backward pass recomputes x - mean
     # from x (which the variance's gradient keeps anyway) inside its own fusions instead of
-    # holding a second activation-sized copy; at M = 1, 128x416 that lowered XLA's
-    # temporary memory from 1.42 to 1.26 GiB.
+    # holding a second activation-sized copy of every normalised activation.
     y = x - mean
     multiplier = jax.lax.rsqrt(var + epsilon) * scale
     return y * multiplier + bias
@@ -187,8 +186,8 @@ def max_pool_3x3_s2(x: ArrayLike) -> jax.Array:
 
     The gradient goes to the first maximum of each window in row-major order (select-and-scatter's
     and torch's rule). For even H and W it is built from the 4 stride-2 planes of the input with
-    fused elementwise ops: ``reduce_window``'s select-and-scatter backward on CPU was 10x slower
-    than torch's max-pool backward.
+    fused elementwise ops: ``reduce_window``'s select-and-scatter backward on CPU was many times
+    slower than torch's max-pool backward (docs/performance.md).
     """
     x = jnp.asarray(x)
     if x.ndim != 4 or x.shape[1] % 2 or x.shape[2] % 2:

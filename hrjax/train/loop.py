@@ -223,10 +223,15 @@ def _host_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
     return {name: float(np.asarray(value)) for name, value in values.items()}
 
 
-def _record(step: int, metrics: Mapping[str, float], steps_per_sec: float) -> dict[str, float]:
+def _record(step: int, metrics: Mapping[str, float], steps_per_sec: float,
+            data_wait_ms: float = math.nan) -> dict[str, float]:
+    """One metrics.jsonl line. ``data/wait_ms``: per step, how long the loop waited for the loader
+    after dispatching the step (0 while the loader keeps up; near the step time when it is the
+    bottleneck)."""
     record: dict[str, Any] = {"step": step, "loss": metrics["loss"]}
     record.update((k, v) for k, v in metrics.items() if k not in ("loss", "skipped", "nonfinite"))
     record["steps_per_sec"] = steps_per_sec
+    record["data/wait_ms"] = data_wait_ms
     record["skipped"] = int(metrics["skipped"])
     return record
 
@@ -344,7 +349,8 @@ def train(
             # before that step runs, so the first step's peak is the step's own and not the
             # compiler's leftovers plus the step's; from then on, large blocks go back to the
             # OS when freed, so resident memory does not creep up from step to step.
-            deadline = None if max_seconds is None else time.perf_counter() + max_seconds
+            budget_start = time.perf_counter()
+            deadline = None if max_seconds is None else budget_start + max_seconds
             pending = [dist.shard_batch(next(batches), mesh)]
             if manage_host_memory:
                 xla_options.map_large_allocations()
@@ -353,28 +359,31 @@ def train(
                 xla_options.release_host_heap()
             bar = None
             if progress and jax.process_index() == 0:
-                from tqdm import tqdm
-
-                bar = stack.enter_context(
-                    tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
-                )
+                bar = stack.enter_context(_ProgressBar(start, total, max_seconds, budget_start))
             saved_step = start  # the start is a checkpoint, or reproducible from the seed
             finished = False
             try:
                 tick, tick_step = time.perf_counter(), step
+                data_wait = 0.0  # seconds the loop waited for the loader since the last log line
                 while step < total and (deadline is None or time.perf_counter() < deadline):
-                    batch = pending.pop() if pending else dist.shard_batch(next(batches), mesh)
-                    state, metrics = global_step(state, batch)
-                    step += 1
+                    batch = pending.pop()
+                    state, metrics = global_step(state, batch)  # dispatched: runs while the
+                    step += 1  # next batch is decoded, stacked and copied to the devices below
+                    if step < total:
+                        waited = time.perf_counter()
+                        local = next(batches)
+                        data_wait += time.perf_counter() - waited
+                        pending.append(dist.shard_batch(local, mesh))
                     if bar is not None:
-                        bar.update(1)
+                        bar.step(step)
                     out_of_time = deadline is not None and time.perf_counter() >= deadline
                     if step % config.train.log_every == 0 or step == total or out_of_time:
                         last = _host_metrics(metrics)
                         now = time.perf_counter()
                         rate = (step - tick_step) / max(now - tick, 1e-9)
-                        tick, tick_step = now, step
-                        metrics_log.write(_record(step, last, rate))
+                        wait_ms = 1e3 * data_wait / max(step - tick_step, 1)
+                        tick, tick_step, data_wait = now, step, 0.0
+                        metrics_log.write(_record(step, last, rate, wait_ms))
                         if bar is not None:
                             bar.set_postfix(_postfix(last, evaluations), refresh=False)
                     if evaluator is not None and (
@@ -382,6 +391,8 @@ def train(
                     ):
                         eval_seconds = evaluate(state, step)
                         tick += eval_seconds  # the logged steps per second count training only
+                        if bar is not None:
+                            bar.pause(eval_seconds)
                         if deadline is not None and not out_of_time:
                             deadline += eval_seconds  # the time budget is for training
                         if bar is not None:
@@ -403,6 +414,49 @@ def train(
 
     final_loss = last.get("loss", math.nan) if last else last_logged_loss(workdir)
     return TrainResult(state, graphdef, step, final_loss, last, workdir, resumed_from, evaluations)
+
+
+class _ProgressBar:
+    """tqdm over the steps, or over the time budget when there is one (a demo's step limit is
+    only a bound, so a bar over it would show an ETA of days); the steps done are in the postfix."""
+
+    def __init__(self, start: int, total: int, max_seconds: float | None, budget_start: float):
+        from tqdm import tqdm
+
+        self._timed = max_seconds is not None
+        if self._timed:
+            self._bar = tqdm(total=round(max_seconds), desc="train", unit="s", dynamic_ncols=True,
+                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total} s [{elapsed}{postfix}]")
+            self._clock = budget_start  # the budget includes the compilation
+        else:
+            self._bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
+        self._postfix = {"step": str(start)}
+
+    def step(self, step: int) -> None:
+        if self._timed:
+            now = time.perf_counter()
+            self._bar.update(max(0.0, min(now - self._clock, self._bar.total - self._bar.n)))
+            self._clock = now
+            self._postfix["step"] = str(step)
+            self._bar.set_postfix(self._postfix, refresh=False)
+        else:
+            self._bar.update(1)
+
+    def pause(self, seconds: float) -> None:
+        """Time spent outside the budget (a held-out evaluation) does not move the bar."""
+        self._clock += seconds
+
+    def set_postfix(self, postfix: dict, refresh: bool = True) -> None:
+        if self._timed:
+            postfix = {"step": self._postfix["step"], **postfix}
+        self._postfix = postfix
+        self._bar.set_postfix(postfix, refresh=refresh)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._bar.close()
 
 
 def _postfix(metrics: Mapping[str, float], evaluations: list[dict[str, float]]) -> dict[str, str]:

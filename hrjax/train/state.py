@@ -131,9 +131,9 @@ def _init_model_state(model_config: ModelConfig, seed: int):
     """(graphdef, params, batch_stats) of ``build_model(model_config, seed=seed)``.
 
     Eagerly, every initialiser is compiled and run on its own, and JAX keeps those executables
-    for the rest of the process: for the paper's networks on 2 CPU cores, 15 s and 0.16 GiB
-    of resident memory. As one program, 8 s, and nothing stays. The values agree with eager
-    initialisation to float rounding. Pretrained encoder weights are read afterwards.
+    for the rest of the process; as one program it is faster and nothing stays
+    (docs/performance.md). The values agree with eager initialisation to float rounding.
+    Pretrained encoder weights are read afterwards.
     """
     from hrjax.models import load_pretrained_encoders
 

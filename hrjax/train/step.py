@@ -29,6 +29,7 @@ from jax import lax
 from jax.sharding import Mesh, PartitionSpec as P
 
 from hrjax.config import Config
+from hrjax.objective import example_keys  # noqa: F401 -- part of this module's interface
 from hrjax.train.state import DATA_AXIS, TrainState, make_optimizer
 from hrjax.xla_options import jit as _jit
 
@@ -46,14 +47,6 @@ def objective_loss_fn(config: Config, axis_name: str | None = DATA_AXIS) -> Loss
         return total_loss(model, batch, config, key, step, axis_name=axis_name)
 
     return loss_fn
-
-
-def example_keys(key: jax.Array, batch: Batch) -> jax.Array:
-    """(b,) keys, one per example of this shard: ``fold_in(key, global example index)``.
-
-    The same example gets the same key on 1 or N devices (unlike ``split(key, b)`` per shard).
-    """
-    return jax.vmap(lambda i: jax.random.fold_in(key, i))(batch["example_index"])
 
 
 def _global_example_index(batch: Batch, axis_name: str) -> jax.Array:
@@ -130,8 +123,8 @@ def make_train_step(
             return params, opt_state, state.batch_stats
 
         # A cond, not a select of new and old: with the old values still read after the
-        # donated buffers are updated in place, XLA copied the optimiser state (205 MiB at
-        # M = 1) at the start of the step and held it through the peak.
+        # donated buffers are updated in place, XLA copied the whole optimiser state at the
+        # start of the step and held it through the peak.
         params, opt_state, batch_stats = lax.cond(
             ok, update, keep, state.params, state.opt_state, grads, batch_stats)
         skipped = state.skipped + jnp.where(ok, 0, 1).astype(state.skipped.dtype)

@@ -1,0 +1,167 @@
+"""Throughput of the training data pipeline on KITTI-sized frames, against the obvious loader.
+
+Writes 1242x375 frames (PNG or JPEG, textured like a street: smooth structure plus fine noise,
+so the codecs work as hard as on camera images) in the KITTI raw layout to a temporary folder,
+then measures, for each output size:
+
+- the obvious loader: one thread, ``cv2.imread`` + colour conversion + ``cv2.resize`` +
+  ``np.stack``, per batch of pairs (two frames per pair);
+- where one frame's time goes, single-threaded on the same files: read (the bytes), decode,
+  convert (BGR -> RGB float32 in [0, 1]), resize, and the batch's assembly;
+- ``hrjax.data.pipeline.BatchIterator`` over ``KittiRawPairs`` (what ``hrjax train`` runs) with
+  1, 2, ... threads, in pairs per second after a warm-up.
+
+    python benchmarks/bench_data.py [--sizes 256x832 128x416] [--threads 1 2] [--formats png jpg]
+                                    [--frames 48] [--batches 12] [--json FILE]
+
+Decoding and resizing run in OpenCV, which releases the GIL, so the pipeline's rate scales with
+the threads up to the cores (check the ``--threads`` rows against ``os.cpu_count()``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import machine_summary  # noqa: E402
+
+from hrjax.data.images import resize_image  # noqa: E402
+from hrjax.data.kitti_raw import KittiRawPairs  # noqa: E402
+from hrjax.data.pipeline import BatchIterator  # noqa: E402
+
+KITTI_SIZE = (375, 1242)
+DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
+# KITTI raw 2011_09_26's rectified camera 02 (S_rect_02, P_rect_02), enough for the loader.
+CALIB = ("S_rect_02: 1.242000e+03 3.750000e+02\n"
+         "P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 "
+         "1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03\n")
+BATCH = 4
+
+
+def street_like(rng: np.random.Generator) -> np.ndarray:
+    """(375, 1242, 3) uint8: large smooth structure plus pixel noise (an image codecs cannot cheat on)."""
+    h, w = KITTI_SIZE
+    coarse = rng.uniform(0, 255, (12, 40, 3)).astype(np.float32)
+    image = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    image += rng.normal(0, 12, image.shape).astype(np.float32)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def write_raw_layout(root: Path, frames: int, fmt: str) -> Path:
+    """A KITTI raw folder with ``frames`` frames of camera 02; returns the split file (pairs t, t+1)."""
+    (root / "2011_09_26").mkdir(parents=True, exist_ok=True)
+    (root / "2011_09_26" / "calib_cam_to_cam.txt").write_text(CALIB)
+    folder = root / DRIVE / "image_02" / "data"
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if fmt == "jpg" else []
+    for frame in range(frames):
+        cv2.imwrite(str(folder / f"{frame:010d}.{fmt}"), street_like(rng), params)
+    split = root / "split.txt"
+    split.write_text("".join(f"{DRIVE} {frame} l\n" for frame in range(frames - 1)))
+    return split
+
+
+def obvious_batch(paths: list[tuple[Path, Path]], height: int, width: int) -> dict[str, np.ndarray]:
+    """The loader everyone writes first: one thread, imread, convert, resize, stack."""
+    def load(path):
+        image = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+    pairs = [(load(ref), load(tgt)) for ref, tgt in paths]
+    return {"reference": np.stack([p[0] for p in pairs]), "target": np.stack([p[1] for p in pairs])}
+
+
+def breakdown(paths: list[Path], height: int, width: int, repeats: int = 3) -> dict[str, float]:
+    """Median ms per frame of read, decode, convert and resize, and ms per batch of assembly."""
+    times = {"read": [], "decode": [], "convert": [], "resize": [], "assemble": []}
+    for _ in range(repeats):
+        frames = []
+        for path in paths:
+            t0 = time.perf_counter()
+            data = np.fromfile(path, np.uint8)
+            t1 = time.perf_counter()
+            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+            t2 = time.perf_counter()
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) * np.float32(1 / 255)
+            t3 = time.perf_counter()
+            frames.append(resize_image(image, height, width))
+            t4 = time.perf_counter()
+            for key, dt in zip(("read", "decode", "convert", "resize"), (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                times[key].append(dt * 1e3)
+        for start in range(0, len(frames) - 2 * BATCH + 1, 2 * BATCH):
+            t0 = time.perf_counter()
+            np.stack(frames[start:start + BATCH])
+            np.stack(frames[start + BATCH:start + 2 * BATCH])
+            times["assemble"].append((time.perf_counter() - t0) * 1e3)
+    return {key: statistics.median(values) for key, values in times.items() if values}
+
+
+def pipeline_rate(source, threads: int, batches: int) -> float:
+    """Pairs per second of BatchIterator with ``threads`` decoding threads, after 2 warm-up batches."""
+    with BatchIterator(source, BATCH, seed=0, num_threads=threads, prefetch=max(2, threads)) as it:
+        for _ in range(2):
+            next(it)
+        start = time.perf_counter()
+        for _ in range(batches):
+            next(it)
+        return batches * BATCH / (time.perf_counter() - start)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", nargs="+", default=["256x832", "128x416"], help="output HxW")
+    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--formats", nargs="+", default=["png", "jpg"], choices=("png", "jpg"))
+    parser.add_argument("--frames", type=int, default=48, help="frames written per format")
+    parser.add_argument("--batches", type=int, default=12, help="timed batches of 4 pairs per row")
+    parser.add_argument("--json", metavar="FILE")
+    args = parser.parse_args(argv)
+    print(machine_summary(), f"| {os.cpu_count()} cores | opencv {cv2.__version__} "
+          f"(its own threads: {cv2.getNumThreads()})")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for fmt in args.formats:
+            root = Path(tmp) / fmt
+            split = write_raw_layout(root, args.frames, fmt)
+            size_kib = np.mean([p.stat().st_size for p in (root / DRIVE / "image_02" / "data").iterdir()]) / 1024
+            for shape in args.sizes:
+                height, width = (int(v) for v in shape.split("x"))
+                source = KittiRawPairs(root, split, height, width)
+                pairs = [(ref, tgt) for ref, tgt, _ in source.pairs]
+                obvious_batch(pairs[:BATCH], height, width)  # warm the page cache and OpenCV
+                start = time.perf_counter()
+                count = 0
+                for first in range(0, min(len(pairs), args.batches * BATCH) - BATCH + 1, BATCH):
+                    obvious_batch(pairs[first:first + BATCH], height, width)
+                    count += BATCH
+                obvious = count / (time.perf_counter() - start)
+                parts = breakdown([p for pair in pairs[:BATCH] for p in pair], height, width)
+                row = {"format": fmt, "file_kib": size_kib, "size": shape, "obvious_pairs_per_s": obvious,
+                       "per_frame_ms": parts}
+                line = (f"{fmt} ({size_kib:.0f} KiB/frame) -> {shape}: obvious loader {obvious:.1f} pairs/s; "
+                        "per frame " + ", ".join(f"{k} {v:.2f} ms" for k, v in parts.items()))
+                for threads in args.threads:
+                    rate = pipeline_rate(source, threads, args.batches)
+                    row[f"pipeline_{threads}_threads_pairs_per_s"] = rate
+                    line += f"; BatchIterator {threads} thread{'s' if threads > 1 else ''}: {rate:.1f} pairs/s"
+                print(line, flush=True)
+                rows.append(row)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
