@@ -115,7 +115,7 @@ def _with_cost(run: Callable[[], object], jitted, *args) -> Callable[[], object]
     """``run`` with ``run.cost()``: (FLOPs, bytes) of ``jitted(*args)`` from XLA's cost analysis and
     ``run.conv_flops()``: its convolutions' FLOPs counted from the traced graph."""
     run.cost = lambda: compiled_cost(jitted.lower(*args).compile())
-    run.conv_flops = lambda: count_conv_flops(jax.make_jaxpr(jitted)(*args).jaxpr)
+    run.conv_flops = lambda: count_conv_flops(jitted.trace(*args).jaxpr.jaxpr)
     return run
 
 

@@ -95,7 +95,7 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
         xla_options.release_host_heap()  # as the train loop does before its first step
         jax.block_until_ready(hr())
         first_s = time.perf_counter() - start
-        conv_flops = count_conv_flops(jax.make_jaxpr(hr.step)(hr.state, hr.batch).jaxpr)
+        conv_flops = count_conv_flops(hr.step.trace(hr.state, hr.batch).jaxpr.jaxpr)
     flops, nbytes = compiled_cost(compiled)
     ref = TorchStep(num_pose_nets, height, width) if (torch is not None and reference and not augment) else None
     load_before = load_average()
@@ -110,10 +110,11 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
         hr_ms, ref_ms = time_interleaved([hr, ref], warmup=1, repeats=repeats, min_time_s=min_time)
     cpu = os.times()
     busy = (cpu.user - cpu_before.user + cpu.system - cpu_before.system) / (time.perf_counter() - wall_before)
+    name = row_name(num_pose_nets, augment) + ("" if kernels else "/no_kernels")
     note = (
-        f"{row_name(num_pose_nets, augment)} {height}x{width}: first call {first_s:.1f} s, "
+        f"{name} {height}x{width}: first call {first_s:.1f} s, "
         f"{hr.num_params / 1e6:.2f} M params (torch {ref.num_params / 1e6:.2f} M)" if ref else
-        f"{row_name(num_pose_nets, augment)} {height}x{width}: first call {first_s:.1f} s, {hr.num_params / 1e6:.2f} M params"
+        f"{name} {height}x{width}: first call {first_s:.1f} s, {hr.num_params / 1e6:.2f} M params"
     )
     note += f", load {load_before}, process cores busy {busy:.2f} (both frameworks together)"
     extra = {"gflop": flops / 1e9, "gbytes": nbytes / 1e9, "conv_gflop_counted": conv_flops / 1e9,
@@ -127,7 +128,6 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
                  f"{conv_flops / 1e9:.1f}), {nbytes / 1e9:.2f} GB; {achieved:.0f} GFLOP/s = "
                  f"{achieved / peak_gflops:.0%} of the matmul rate ({peak_gflops:.0f}); floors: compute "
                  f"{extra['compute_floor_ms']:.0f} ms, memory {extra['memory_floor_ms']:.0f} ms")
-    name = row_name(num_pose_nets, augment) + ("" if kernels else "/no_kernels")
     row = Row(name, f"{BATCH}x{height}x{width}", hr_ms, ref_ms,
               reference="torch eager" if ref else "", extra=extra)
     return row, note

@@ -124,9 +124,10 @@ def compiled_cost(compiled) -> tuple[float, float]:
 
 
 def count_conv_flops(jaxpr) -> float:
-    """FLOPs of every convolution in a (closed) jaxpr, sub-jaxprs included, counted from the shapes:
-    2 x output elements x input features per group x kernel window (a hand count of what the
-    networks and their gradients convolve; zeros of dilated inputs count, as for XLA)."""
+    """FLOPs of every convolution in a jaxpr, sub-jaxprs included, counted from the shapes:
+    2 x output elements x input features per group x kernel window. A hand count of what the
+    networks and their gradients convolve; it counts the multiplications with the zeros of the
+    padding and of dilated inputs (backward convolutions), so it bounds XLA's count from above."""
     import jax
 
     total = 0.0
