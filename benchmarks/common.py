@@ -87,14 +87,20 @@ def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
     import jax.numpy as jnp
 
     a = jnp.ones((n, n), jnp.float32)
-    matmul = jax.jit(lambda x: x @ x)
-    jax.block_until_ready(matmul(a))
+    return 2 * n**3 / _best_seconds(jax.jit(lambda x: x @ x), a, repeats) / 1e9
+
+
+def _best_seconds(jitted, x, repeats: int) -> float:
+    """The fastest of ``repeats`` calls of ``jitted(x)`` after one warm-up call."""
+    import jax
+
+    jax.block_until_ready(jitted(x))
     best = math.inf
     for _ in range(repeats):
         start = time.perf_counter()
-        jax.block_until_ready(matmul(a))
+        jax.block_until_ready(jitted(x))
         best = min(best, time.perf_counter() - start)
-    return 2 * n**3 / best / 1e9
+    return best
 
 
 def jax_copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
@@ -104,14 +110,7 @@ def jax_copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> floa
     import jax.numpy as jnp
 
     x = jnp.ones((nbytes // 4,), jnp.float32)
-    scale = jax.jit(lambda v: v * 1.0001)
-    jax.block_until_ready(scale(x))
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(scale(x))
-        best = min(best, time.perf_counter() - start)
-    return 2 * x.nbytes / best / 1e9
+    return 2 * x.nbytes / _best_seconds(jax.jit(lambda v: v * 1.0001), x, repeats) / 1e9
 
 
 def compiled_cost(compiled) -> tuple[float, float]:
