@@ -9,10 +9,9 @@ rmse, a1}, pose {rpe_trans, rpe_rot, ate_5frame} of the last PoseNet level), wit
 table, bars with error bars and held-out curves beside it (``benchmarks/study.py``). A finished
 run is skipped when the command is repeated, an interrupted one resumes from its checkpoint.
 
-Scale: the shipped config ``cpu_ablation`` (32x96, quarter-width networks, 2000 steps), chosen so
-that the whole table (31 runs) fits in about three hours on a 2-core CPU; see docs/results.md.
-World ``kitti06`` trains at 64x192 (``--set data.height=64 data.width=192``, the study's default
-for that world), since 32x96 leaves too little of the real frames.
+Scale: the shipped config ``cpu_ablation`` (64x192, quarter-width networks, 1000 steps), chosen
+so that the whole table (31 runs) fits in about three hours on a 2-core CPU; see docs/results.md.
+World ``kitti06`` trains on the 51 real frames at the same size.
 """
 
 from __future__ import annotations
@@ -55,6 +54,6 @@ if __name__ == "__main__":
         description="Table III at CPU scale",
         base_config="cpu_ablation",
         base_overrides=[],
-        default_steps=2000, default_seeds=(0, 1, 2, 3, 4), default_out="docs/results/ablation",
+        default_steps=1000, default_seeds=(0, 1, 2, 3, 4), default_out="docs/results/ablation",
         compare=COMPARE,
     ))

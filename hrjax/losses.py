@@ -238,15 +238,7 @@ def pair_losses(
     ref_depth: ArrayLike,
     T_ref_from_tgt: ArrayLike,
     K: ArrayLike,
-    *,
-    l1_weight: float = 0.15,
-    auto_mask: bool = True,
-    weight_mask: bool = True,
-    identity_error: ArrayLike | None = None,
-    auto_mask_error: str = "photometric",
-    mean_over: str = "valid",
-    min_mask_elements: int = 0,
-    clip_l1: bool = False,
+    **options,
 ) -> PairLosses:
     """L^R and L^GC (design.md 2.2) for one example, one direction, one level and one scale.
 
@@ -254,32 +246,14 @@ def pair_losses(
       target, reference: (H, W, C) images.
       tgt_depth, ref_depth: (H, W) full-resolution depths of the two views.
       T_ref_from_tgt: (4, 4) pose; K: (3, 3) intrinsics.
-      l1_weight: lambda of sigma (0.15).
-      auto_mask, weight_mask, identity_error, auto_mask_error, mean_over, min_mask_elements,
-        clip_l1: as for ``losses_from_warp``.
+      **options: the keyword arguments of ``losses_from_warp`` (l1_weight, auto_mask, ...).
 
     ``inverse_warp`` of the reference with the target's depth, then ``losses_from_warp``.
     """
-    target = jnp.asarray(target)
     warped, valid, projected, sampled = inverse_warp(
         reference, tgt_depth, T_ref_from_tgt, K, ref_depth
     )
-    return losses_from_warp(
-        target,
-        reference,
-        warped,
-        valid,
-        projected,
-        sampled,
-        l1_weight=l1_weight,
-        auto_mask=auto_mask,
-        weight_mask=weight_mask,
-        identity_error=identity_error,
-        auto_mask_error=auto_mask_error,
-        mean_over=mean_over,
-        min_mask_elements=min_mask_elements,
-        clip_l1=clip_l1,
-    )
+    return losses_from_warp(target, reference, warped, valid, projected, sampled, **options)
 
 
 def losses_from_warp(

@@ -21,6 +21,23 @@ os.environ["HRJAX_COMPILATION_CACHE"] = "0"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+def _implementations() -> list:
+    """"xla" (what GPUs and TPUs run) and, where a C++ compiler exists, "cpu_kernels"."""
+    from hrjax import kernels
+
+    skip = pytest.mark.skip(reason="no C++ compiler: the kernels cannot be built")
+    return ["xla", pytest.param("cpu_kernels", marks=() if kernels.compiler() else skip)]
+
+
+IMPLEMENTATIONS = _implementations()
+
+
+@pytest.fixture(params=IMPLEMENTATIONS)
+def implementation(request) -> str:
+    """Each geometry op's two implementations: a test that takes this runs once per variant."""
+    return request.param
+
+
 def kitti_samples_dir() -> Path:
     """The folder of real KITTI sample files: $HRJAX_KITTI_SAMPLES, else ../shared/data/kitti_samples."""
     env = os.environ.get("HRJAX_KITTI_SAMPLES")
@@ -38,8 +55,9 @@ def kitti_samples() -> Path:
 # Modules whose code runs on the C++ kernels on CPU and on pure JAX on GPU/TPU: the README's test
 # command runs them a second time with HRJAX_CPU_KERNELS=0 (`pytest -m accelerator_path`), so
 # the code accelerators run is tested on every change too.
+# The warps' own tests take the ``implementation`` fixture instead and run both variants here.
 ACCELERATOR_PATH_MODULES = {
-    "test_camera", "test_inverse_warp", "test_forward_warp", "test_near_integer", "test_losses",
+    "test_losses",
     "test_objective", "test_stop_depth", "test_refinement", "test_augment_holes", "test_augment_loss",
     "test_augment_view", "test_train_step", "test_jax_util", "test_official_reduction",
 }

@@ -139,23 +139,25 @@ def test_scale_intrinsics_matches_cv2_resize(size, new_size, interpolation, tol)
     assert abs(naive_u - cu) > abs(u2 - cu) + 0.05
 
 
-@pytest.mark.parametrize("implementation", ["xla", None])
-def test_reproject_matches_numpy(implementation):
-    """u, v, z of every pixel seen from a moved camera, against float64 NumPy (None: the C++
-    kernel on CPU when it builds)."""
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_reproject_matches_numpy(implementation, dtype):
+    """u, v, z of every pixel seen from a moved camera, against float64 NumPy."""
     rng = np.random.default_rng(5)
     depth = rng.uniform(1, 10, (6, 9))
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(np.array([0.05, -0.1, 0.02]))[0]
     T[:3, 3] = [0.3, -0.2, 0.5]
-    u, v, z = jax.jit(lambda d, t, k: reproject(d, t, k, implementation=implementation))(
-        *(x.astype(np.float32) for x in (depth, T, K_SKEW))
-    )
+    with jax.enable_x64(dtype == np.float64):
+        u, v, z = jax.jit(lambda d, t, k: reproject(d, t, k, implementation=implementation))(
+            *(x.astype(dtype) for x in (depth, T, K_SKEW))
+        )
+        assert u.dtype == v.dtype == z.dtype == dtype
     points = np_backproject(depth, K_SKEW) @ T[:3, :3].T + T[:3, 3]
     hom = points @ K_SKEW.T
-    np.testing.assert_allclose(u, hom[..., 0] / hom[..., 2], rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(v, hom[..., 1] / hom[..., 2], rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(z, points[..., 2], rtol=1e-5)
+    rtol, atol = (1e-5, 1e-4) if dtype == np.float32 else (1e-12, 1e-11)
+    np.testing.assert_allclose(u, hom[..., 0] / hom[..., 2], rtol=rtol, atol=atol)
+    np.testing.assert_allclose(v, hom[..., 1] / hom[..., 2], rtol=rtol, atol=atol)
+    np.testing.assert_allclose(z, points[..., 2], rtol=rtol)
 
 
 def test_reproject_names_the_expected_shapes():

@@ -1,7 +1,7 @@
 """A short regression check that the method learns (benchmarks/stability.py has the evidence).
 
-500 steps of ``cpu_ablation`` (32x96, quarter-width networks, augmentation on) with the shipped
-defaults must bring the held-out depth error well below a constant depth's, and the depth maps
+500 steps of ``cpu_ablation`` shrunk to 32x96 (quarter-width networks, M = 2, augmentation on) with
+the shipped defaults must bring the held-out depth error well below a constant depth's, and the depth maps
 must not be flat. With the paper text's literal loss weights (alpha_2 = 0.1 for L^GC) the
 DepthNet collapsed to flat maps within 250 steps and stayed at the constant-depth error.
 """
@@ -26,8 +26,8 @@ def test_held_out_depth_error_falls_well_below_a_constant_depth(tmp_path):
     env["JAX_PLATFORMS"] = "cpu"
     workdir = tmp_path / "run"
     cmd = [sys.executable, "-m", "hrjax", "train", "--config", "cpu_ablation", "--workdir", str(workdir),
-           "--steps", "500", "--no-progress", "--set", "train.eval_every=500", "data.synthetic_frames=30",
-           "data.eval_frames=20", "augment.filler=diffuse"]
+           "--steps", "500", "--no-progress", "--set", "data.height=32", "data.width=96", "train.eval_every=500",
+           "data.synthetic_frames=30", "data.eval_frames=20", "augment.filler=diffuse"]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-4000:]
     rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,9 +114,9 @@ def test_ssim_dissimilarity_is_clipped_half_complement():
     assert got.max() > 0.5 and got.min() >= 0.0 and got.max() <= 1.0
 
 
-def test_photometric_error_matches_reference_and_identical_images_give_zero():
+def test_photometric_error_matches_reference_and_identical_images_give_zero(implementation):
     a, b = random_images(4, (2, 6, 7, 3))
-    fn = jax.jit(losses.photometric_error)
+    fn = jax.jit(functools.partial(losses.photometric_error, implementation=implementation))
     got = np.asarray(fn(a, b))
     assert got.shape == (2, 6, 7)
     for i in range(2):
@@ -123,33 +125,34 @@ def test_photometric_error_matches_reference_and_identical_images_give_zero():
     assert np.abs(same).max() < 1e-6
 
 
-def test_photometric_error_constant_offset_closed_form():
+def test_photometric_error_constant_offset_closed_form(implementation):
     # Constant images: no variance, so SSIM is the luminance term only.
     c, delta = 0.3, 0.2
     a = np.full((5, 6, 3), c, np.float64)
     b = a + delta
     with jax.enable_x64(True):
-        got = np.asarray(jax.jit(losses.photometric_error)(a, b))
+        got = np.asarray(jax.jit(functools.partial(losses.photometric_error, implementation=implementation))(a, b))
     luminance = (2 * c * (c + delta) + C1) / (c**2 + (c + delta) ** 2 + C1)
     expected = 0.15 * delta + 0.85 * (1 - luminance) / 2
     np.testing.assert_allclose(got, expected, rtol=1e-10)
 
 
-def test_photometric_error_textured_offset_closed_form():
+def test_photometric_error_textured_offset_closed_form(implementation):
     # b = a + delta: var and cov unchanged, so SSIM = luminance term of the local means.
     a, _ = random_images(5, (6, 8, 3), np.float64)
     delta = 0.1
     with jax.enable_x64(True):
-        got = np.asarray(jax.jit(losses.photometric_error, static_argnums=2)(a, a + delta, 0.4))
+        error = functools.partial(losses.photometric_error, implementation=implementation)
+        got = np.asarray(jax.jit(error, static_argnums=2)(a, a + delta, 0.4))
     mu = np_box_mean(a)
     luminance = (2 * mu * (mu + delta) + C1) / (mu**2 + (mu + delta) ** 2 + C1)
     expected = 0.4 * delta + 0.6 * ((1 - luminance) / 2).mean(-1)
     np.testing.assert_allclose(got, expected, rtol=1e-9)
 
 
-def test_photometric_error_l1_only():
+def test_photometric_error_l1_only(implementation):
     a, b = random_images(6, (4, 5, 3))
-    got = np.asarray(losses.photometric_error(a, b, l1_weight=1.0))
+    got = np.asarray(losses.photometric_error(a, b, l1_weight=1.0, implementation=implementation))
     np.testing.assert_allclose(got, np.abs(a - b).mean(-1), atol=1e-7)
 
 

@@ -22,7 +22,27 @@ def augment_view_timed(
     filler: str = "telea",
     diffuse_iterations: int | None = None,
 ) -> tuple[tuple[jax.Array, ...], jax.Array]:
-    """``augment_view`` plus the host milliseconds Telea took (0 for the diffuse filler)."""
+    """The view of one example from the camera moved by ``T_aug`` (T_new_from_old), and the
+    host milliseconds Telea took (0 for the diffuse filler).
+
+    Args:
+      image: (H, W, C) frame X^t, floats in [0, 1].
+      depth: (H, W) its (predicted) depth; stop_gradient'ed here.
+      T_aug: (4, 4) maps X^t's camera points to the new camera's.
+      K: (3, 3) intrinsics of both views.
+      dilation: side of the square kernel of dilate(H'); odd.
+      radius: Telea's inpainting radius.
+      filler: "telea" (OpenCV on the host, via a host callback) or "diffuse" (pure JAX).
+      diffuse_iterations: passes of the diffuse filler; default dilation // 2, the fewest that
+        reach every H3 pixel.
+
+    Returns:
+      (image, depth, hit, dilated, fill), elapsed_ms:
+      image: (H, W, C) X^t_aug: splatted colours on hits, filled H3 pixels, 0 elsewhere.
+      depth: (H, W) z of the splatted points in the new camera, 0 where nothing landed.
+      hit, dilated, fill: (H, W) 0/1 masks H', H2 = dilate(H'), H3 = H2 - H'.
+      elapsed_ms: () float32.
+    """
     if filler not in FILLERS:
         raise ValueError(f"filler {filler!r} is not one of {FILLERS}")
     image = jnp.asarray(image)
@@ -39,42 +59,11 @@ def augment_view_timed(
 
 
 def augment_view(
-    image: ArrayLike,
-    depth: ArrayLike,
-    T_aug: ArrayLike,
-    K: ArrayLike,
-    *,
-    dilation: int = 3,
-    radius: int = 3,
-    filler: str = "telea",
-    diffuse_iterations: int | None = None,
+    image: ArrayLike, depth: ArrayLike, T_aug: ArrayLike, K: ArrayLike, **options
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
-    """The view of one example from the camera moved by ``T_aug`` (T_new_from_old).
+    """``augment_view_timed`` without the time: (image, depth, hit, dilated, fill) of the view.
 
-    Args:
-      image: (H, W, C) frame X^t, floats in [0, 1].
-      depth: (H, W) its (predicted) depth; stop_gradient'ed here.
-      T_aug: (4, 4) maps X^t's camera points to the new camera's.
-      K: (3, 3) intrinsics of both views.
-      dilation: side of the square kernel of dilate(H'); odd.
-      radius: Telea's inpainting radius.
-      filler: "telea" (OpenCV on the host, via a host callback) or "diffuse" (pure JAX).
-      diffuse_iterations: passes of the diffuse filler; default dilation // 2, the fewest that
-        reach every H3 pixel.
-
-    Returns:
-      image: (H, W, C) X^t_aug: splatted colours on hits, filled H3 pixels, 0 elsewhere.
-      depth: (H, W) z of the splatted points in the new camera, 0 where nothing landed.
-      hit, dilated, fill: (H, W) 0/1 masks H', H2 = dilate(H'), H3 = H2 - H'.
+    ``options``: dilation, radius, filler, diffuse_iterations, as ``augment_view_timed``.
     """
-    views, _ = augment_view_timed(
-        image,
-        depth,
-        T_aug,
-        K,
-        dilation=dilation,
-        radius=radius,
-        filler=filler,
-        diffuse_iterations=diffuse_iterations,
-    )
+    views, _ = augment_view_timed(image, depth, T_aug, K, **options)
     return views
