@@ -9,7 +9,10 @@ then measures, for each output size:
 - where one frame's time goes, single-threaded on the same files: read (the bytes), decode,
   convert (BGR -> RGB float32 in [0, 1]), resize, and the batch's assembly;
 - ``hrjax.data.pipeline.BatchIterator`` over ``KittiRawPairs`` (what ``hrjax train`` runs) with
-  1, 2, ... threads, in pairs per second after a warm-up.
+  1, 2, ... threads, in pairs per second after a warm-up;
+- the same source through grain (``MapDataset.shuffle().map(load).batch()`` read with
+  ``ReadOptions(num_threads=...)``), when grain is installed: the JAX ecosystem's loader on the
+  same frames and the same per-example work.
 
     python benchmarks/bench_data.py [--sizes 256x832 128x416] [--threads 1 2] [--formats png jpg]
                                     [--frames 48] [--batches 12] [--json FILE]
@@ -119,6 +122,27 @@ def pipeline_rate(source, threads: int, batches: int) -> float:
         return batches * BATCH / (time.perf_counter() - start)
 
 
+def grain_rate(source, threads: int, batches: int) -> float | None:
+    """Pairs per second of grain's threaded MapDataset pipeline over ``source``; None without grain."""
+    try:
+        import grain
+    except ImportError:
+        return None
+    rng = np.random.default_rng(0)
+    flips = rng.uniform(size=len(source)) < 0.5
+    dataset = (grain.MapDataset.range(len(source)).shuffle(seed=0).repeat()
+               .map(lambda i: source.load(int(i), bool(flips[i])))
+               .batch(BATCH, batch_fn=lambda ex: {k: np.stack([e[k] for e in ex]) for k in ex[0]}))
+    options = grain.ReadOptions(num_threads=threads, prefetch_buffer_size=2 * threads * BATCH)
+    iterator = iter(dataset.to_iter_dataset(options))
+    for _ in range(2):
+        next(iterator)
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(iterator)
+    return batches * BATCH / (time.perf_counter() - start)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", default=["256x832", "128x416"], help="output HxW")
@@ -156,6 +180,10 @@ def main(argv=None) -> int:
                     rate = pipeline_rate(source, threads, args.batches)
                     row[f"pipeline_{threads}_threads_pairs_per_s"] = rate
                     line += f"; BatchIterator {threads} thread{'s' if threads > 1 else ''}: {rate:.1f} pairs/s"
+                    rate = grain_rate(source, threads, args.batches)
+                    if rate is not None:
+                        row[f"grain_{threads}_threads_pairs_per_s"] = rate
+                        line += f", grain {rate:.1f}"
                 print(line, flush=True)
                 rows.append(row)
     if args.json:

@@ -25,8 +25,13 @@ def _implementations() -> list:
     """"xla" (what GPUs and TPUs run) and, where a C++ compiler exists, "cpu_kernels"."""
     from hrjax import kernels
 
-    skip = pytest.mark.skip(reason="no C++ compiler: the kernels cannot be built")
-    return ["xla", pytest.param("cpu_kernels", marks=() if kernels.compiler() else skip)]
+    if not kernels.enabled_by_env():
+        marks = pytest.mark.skip(reason=f"{kernels.ENV_SWITCH}=0: the pure-JAX path only")
+    elif kernels.compiler() is None:
+        marks = pytest.mark.skip(reason="no C++ compiler: the kernels cannot be built")
+    else:
+        marks = ()
+    return ["xla", pytest.param("cpu_kernels", marks=marks)]
 
 
 IMPLEMENTATIONS = _implementations()
