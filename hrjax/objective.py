@@ -29,6 +29,7 @@ from hrjax.losses import (
     photometric_error,
     smoothness_loss,
 )
+from hrjax.median import median
 from hrjax.refinement import refine_poses
 
 DIRECTIONS = ("fwd", "bwd")
@@ -339,7 +340,7 @@ def diagnostics(depth: ArrayLike, T_ref_from_tgt: ArrayLike) -> dict[str, jax.Ar
     flat = depth.reshape(depth.shape[0], -1)
     spread = jnp.std(flat, axis=-1) / jnp.mean(flat, axis=-1)
     t = jax.lax.stop_gradient(jnp.asarray(T_ref_from_tgt))[:, :3, 3]
-    relative = jnp.linalg.norm(t, axis=-1) / jnp.median(flat, axis=-1)
+    relative = jnp.linalg.norm(t, axis=-1) / median(flat)
     return {"depth/spread": jnp.mean(spread), "pose/translation": jnp.mean(relative)}
 
 

@@ -13,6 +13,7 @@ from hrjax.augment.sampling import sample_pose
 from hrjax.augment.view import augment_view_timed
 from hrjax.config import AugmentConfig
 from hrjax.geometry import matrix_to_quaternion
+from hrjax.median import median
 from hrjax.refinement import PoseNetFn, refine_poses
 
 
@@ -88,7 +89,7 @@ def sample_poses(
 def scene_scale(depth: ArrayLike) -> jax.Array:
     """(B, H, W) depth -> (B,) its per-example median, the unit of relative translations."""
     depth = jax.lax.stop_gradient(jnp.asarray(depth))
-    return jnp.median(depth.reshape(depth.shape[0], -1), axis=-1)
+    return median(depth.reshape(depth.shape[0], -1))
 
 
 def augmentation_poses(key: jax.Array, depth: ArrayLike, config: AugmentConfig) -> jax.Array:

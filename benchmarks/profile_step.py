@@ -1,0 +1,158 @@
+"""Where the hrjax train step's time goes: JAX's profiler over a few steps, summed per HLO op.
+
+    python benchmarks/profile_step.py [--rows M1 M2+aug] [--shape 128x416] [--steps 3] [--json FILE]
+
+Each row builds the production step of ``bench_train_step.py`` (the paper's networks, batch 4,
+one device, state donated), compiles it, runs one step, then records ``--steps`` steps with
+``jax.profiler.trace``. The trace's events of the XLA CPU executor are named after the compiled
+program's instructions (``convolution.12``, ``fusion.3``, ``custom-call.7``); each is put in a
+category from the optimised HLO: convolutions (and fusions around one), the C++ kernels
+(custom calls), reductions, copies and transposes, the rest of the elementwise work, and the
+host callback. Per category: milliseconds per step (the events' durations summed, so work that
+ran at the same time on both cores counts twice) and its share of the sum, beside the step's
+wall time; then the instructions that took the most.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+
+import jax
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import machine_summary  # noqa: E402
+
+from hrjax import xla_options  # noqa: E402
+from train_steps import HrjaxStep  # noqa: E402
+
+ROWS = {"M1": (1, False), "M2": (2, False), "M2+aug": (2, True)}
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*[^=]*?\s([\w\-]+)\(", re.M)
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$", re.M)
+
+
+def hlo_categories(hlo_text: str) -> dict[str, str]:
+    """{instruction name: category} of the top-level instructions of an optimised HLO module."""
+    # The opcodes inside each computation (fusions call theirs by name).
+    bodies: dict[str, list[str]] = {}
+    current = None
+    for line in hlo_text.splitlines():
+        head = _COMPUTATION.match(line)
+        if head:
+            current = head.group(1)
+            bodies[current] = []
+            continue
+        match = _INSTRUCTION.match(line)
+        if match and current is not None:
+            bodies[current].append(match.group(2))
+    categories = {}
+    for line in hlo_text.splitlines():
+        match = _INSTRUCTION.match(line)
+        if not match:
+            continue
+        name, opcode = match.groups()
+        called = re.search(r"calls=%?([\w.\-]+)", line)
+        inner = set(bodies.get(called.group(1), [])) if called else set()
+        categories[name] = categorize(opcode, inner, line)
+    return categories
+
+
+_LAYOUT_OPS = {"copy", "transpose", "reverse", "reshape", "bitcast", "parameter"}
+
+
+def categorize(opcode: str, inner: set[str], line: str) -> str:
+    """One of a few categories for an instruction (``inner``: the opcodes of a fusion's body)."""
+    if opcode == "convolution" or "convolution" in inner or "ynn" in line.split("=")[0]:
+        return "convolution"
+    if opcode == "custom-call":
+        return "host callback" if "callback" in line or "host_function" in line else "C++ kernels"
+    if opcode in _LAYOUT_OPS or (inner and inner <= _LAYOUT_OPS):
+        return "copies, transposes"
+    if opcode == "sort" or "sort" in inner:
+        return "sort"
+    if opcode == "dot" or "dot" in inner:
+        return "matmul"
+    if opcode in ("reduce", "reduce-window") or inner & {"reduce", "reduce-window"}:
+        return "reductions"
+    if opcode in ("scatter", "gather", "dynamic-slice", "dynamic-update-slice") or inner & {"scatter", "gather"}:
+        return "gather, scatter"
+    if opcode in ("while", "conditional", "call"):
+        return "control flow"
+    return "elementwise"
+
+
+def trace_events(folder: str) -> list[dict]:
+    files = glob.glob(os.path.join(folder, "**", "*.trace.json.gz"), recursive=True)
+    if not files:
+        raise RuntimeError(f"no trace written under {folder}")
+    with gzip.open(max(files, key=os.path.getmtime)) as f:
+        return [e for e in json.load(f)["traceEvents"] if e.get("ph") == "X"]
+
+
+def profile(row: str, height: int, width: int, steps: int) -> dict:
+    num_pose_nets, augment = ROWS[row]
+    step = HrjaxStep(num_pose_nets, augment, height, width)
+    compiled = step.step.lower(step.state, step.batch).compile()
+    categories = hlo_categories(compiled.as_text())
+    xla_options.release_host_heap()
+    jax.block_until_ready(step())
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        with jax.profiler.trace(folder):
+            for _ in range(steps):
+                jax.block_until_ready(step())
+        wall_ms = (time.perf_counter() - start) * 1e3 / steps
+        events = trace_events(folder)
+    per_instruction: dict[str, float] = collections.defaultdict(float)
+    for e in events:
+        if e["name"] in categories:
+            per_instruction[e["name"]] += e.get("dur", 0.0) / 1e3 / steps
+    per_category: dict[str, float] = collections.defaultdict(float)
+    for name, ms in per_instruction.items():
+        per_category[categories[name]] += ms
+    top = sorted(per_instruction.items(), key=lambda kv: -kv[1])[:15]
+    return {"row": row, "shape": f"{height}x{width}", "wall_ms_per_step": wall_ms,
+            "summed_ms_per_step": sum(per_instruction.values()),
+            "categories_ms": dict(sorted(per_category.items(), key=lambda kv: -kv[1])),
+            "top_instructions_ms": [(name, categories[name], ms) for name, ms in top]}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", nargs="+", default=["M1"], choices=sorted(ROWS))
+    parser.add_argument("--shape", default="128x416", help="HxW")
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--json", metavar="FILE")
+    args = parser.parse_args(argv)
+    height, width = (int(v) for v in args.shape.split("x"))
+    print(machine_summary())
+    results = []
+    for row in args.rows:
+        result = profile(row, height, width, args.steps)
+        results.append(result)
+        total = result["summed_ms_per_step"]
+        print(f"\n{row} {args.shape}: wall {result['wall_ms_per_step']:.0f} ms per step (under the "
+              f"profiler), instructions summed {total:.0f} ms")
+        for category, ms in result["categories_ms"].items():
+            print(f"  {category:20s} {ms:8.1f} ms  {ms / total:6.1%}")
+        print("  most expensive instructions:")
+        for name, category, ms in result["top_instructions_ms"]:
+            print(f"    {name:40s} {category:20s} {ms:8.1f} ms")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+            f.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
