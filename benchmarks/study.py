@@ -25,6 +25,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from typing import NamedTuple
 from pathlib import Path
 
 import numpy as np
@@ -171,8 +172,18 @@ def _value(entry: dict, key: str) -> float:
     return entry["depth"].get(key, entry["pose"].get(key, math.nan))
 
 
+class Summary(NamedTuple):
+    """One metric of one row over its seeds."""
+
+    mean: float
+    std: float  # nan for one seed
+    n: int
+    values: list[float]
+    seeds: list[int]  # of ``values``, in the same order
+
+
 def summarize(results: list[dict], rows: Sequence[str], world: str, steps: int) -> dict:
-    """{row: {metric: (mean, std, n, values)}} over the seeds of each row."""
+    """{row: {metric: Summary}} over the seeds of each row."""
     table = {}
     for name in rows:
         entries = [e for e in results if e["row"] == name and e["world"] == world and e["steps"] == steps]
@@ -180,12 +191,19 @@ def summarize(results: list[dict], rows: Sequence[str], world: str, steps: int) 
             continue
         table[name] = {}
         for key in (*DEPTH_KEYS, *POSE_KEYS):
-            values = [_value(e, key) for e in entries]
-            values = [v for v in values if not math.isnan(v)]
+            by_seed = {e["seed"]: _value(e, key) for e in entries}
+            by_seed = {seed: v for seed, v in sorted(by_seed.items()) if not math.isnan(v)}
+            values = list(by_seed.values())
             if values:
                 std = float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
-                table[name][key] = (float(np.mean(values)), std, len(values), values)
+                table[name][key] = Summary(float(np.mean(values)), std, len(values), values, list(by_seed))
     return table
+
+
+def paired_differences(table: dict, a: str, b: str, key: str) -> list[float]:
+    """Row b minus row a, seed by seed, over the seeds both have."""
+    first, second = (dict(zip(table[r][key].seeds, table[r][key].values)) for r in (a, b))
+    return [second[s] - first[s] for s in sorted(set(first) & set(second))]
 
 
 def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baselines: dict | None = None,
@@ -198,7 +216,7 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
         cells = []
         for key in keys:
             if key in metrics:
-                mean, std, _, _ = metrics[key]
+                mean, std = metrics[key].mean, metrics[key].std
                 cells.append(f"{mean:.4f} +- {std:.4f}" if not math.isnan(std) else f"{mean:.4f}")
             else:
                 cells.append("-")
@@ -208,7 +226,9 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
             f"{pose[k]:.4f}" if k in pose else "-" for k in keys) + " |")
     pairs = [(a, b) for a, b in compare if a in table and b in table]
     if pairs:
-        lines += ["", "Differences (second minus first) and whether they exceed two standard errors:", "",
+        lines += ["", "Differences (second minus first), with the standard error of the difference of two means",
+                  "(SE) and that of the seed-by-seed differences (paired: a seed gives both rows the same",
+                  "data order and the same initial DepthNet); **bold** where it exceeds two of either:", "",
                   "| step | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
         for a, b in pairs:
             cells = []
@@ -216,10 +236,14 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
                 if key not in table[a] or key not in table[b]:
                     cells.append("-")
                     continue
-                (ma, sa, na, _), (mb, sb, nb, _) = table[a][key], table[b][key]
+                (ma, sa, na), (mb, sb, nb) = table[a][key][:3], table[b][key][:3]
                 se = math.sqrt((sa**2 / na if na > 1 else 0) + (sb**2 / nb if nb > 1 else 0))
-                mark = " **(>2 SE)**" if se > 0 and abs(mb - ma) > 2 * se else ""
-                cells.append(f"{mb - ma:+.4f} (SE {se:.4f}){mark}")
+                paired = paired_differences(table, a, b, key)
+                paired_se = float(np.std(paired, ddof=1) / math.sqrt(len(paired))) if len(paired) > 1 else math.nan
+                exceeds = (se > 0 and abs(mb - ma) > 2 * se) or (
+                    paired_se > 0 and abs(float(np.mean(paired))) > 2 * paired_se)
+                cell = f"{mb - ma:+.4f} (SE {se:.4f}; paired {paired_se:.4f})"
+                cells.append(f"**{cell}**" if exceeds else cell)
             lines.append(f"| `{a}` -> `{b}` | " + " | ".join(cells) + " |")
     lines += ["", "Rows:", ""] + [f"- `{name}`: {rows[name].description} (`{' '.join(rows[name].overrides) or 'base'}`)"
                                   for name in table if name in rows]
@@ -241,7 +265,7 @@ def plot(table: dict, world: str, steps: int, path: Path, baselines: dict | None
         stds = [0.0 if (s is None or math.isnan(s)) else s for s in stds]
         ax.bar(range(len(names)), means, yerr=stds, capsize=3, color="tab:blue", alpha=0.8)
         for n_i, n in enumerate(names):
-            values = table[n].get(key, (0, 0, 0, []))[3]
+            values = table[n][key].values if key in table[n] else []
             ax.plot([n_i] * len(values), values, "k.", ms=3)
         for b_i, (bname, pose) in enumerate((baselines or {}).items()):
             if key in pose:
