@@ -11,6 +11,11 @@ category from the optimised HLO: convolutions (and fusions around one), the C++ 
 host callback. Per category: milliseconds per step (the events' durations summed, so work that
 ran at the same time on both cores counts twice) and its share of the sum, beside the step's
 wall time; then the instructions that took the most.
+
+The convolutions run as tasks on Eigen's thread pool, which the trace does not name: their
+thunks' events cover only the launch, so the convolutions' time is the worker threads' time
+that no event covers (printed as "untraced"). Run it on an idle machine: with other work on the
+cores, the wall time includes the waits.
 """
 
 from __future__ import annotations
@@ -71,7 +76,7 @@ _LAYOUT_OPS = {"copy", "transpose", "reverse", "reshape", "bitcast", "parameter"
 
 def categorize(opcode: str, inner: set[str], line: str) -> str:
     """One of a few categories for an instruction (``inner``: the opcodes of a fusion's body)."""
-    if opcode == "convolution" or "convolution" in inner or "ynn" in line.split("=")[0]:
+    if opcode == "convolution" or "convolution" in inner:
         return "convolution"
     if opcode == "custom-call":
         return "host callback" if "callback" in line or "host_function" in line else "C++ kernels"
@@ -90,12 +95,17 @@ def categorize(opcode: str, inner: set[str], line: str) -> str:
     return "elementwise"
 
 
-def trace_events(folder: str) -> list[dict]:
+def trace_events(folder: str) -> tuple[list[dict], set]:
+    """The complete events of the newest trace under ``folder``, and the (pid, tid) of XLA's
+    Eigen worker threads."""
     files = glob.glob(os.path.join(folder, "**", "*.trace.json.gz"), recursive=True)
     if not files:
         raise RuntimeError(f"no trace written under {folder}")
     with gzip.open(max(files, key=os.path.getmtime)) as f:
-        return [e for e in json.load(f)["traceEvents"] if e.get("ph") == "X"]
+        events = json.load(f)["traceEvents"]
+    workers = {(e.get("pid"), e.get("tid")) for e in events if e.get("ph") == "M"
+               and e.get("name") == "thread_name" and "XLAEigen" in e.get("args", {}).get("name", "")}
+    return [e for e in events if e.get("ph") == "X"], workers
 
 
 def profile(row: str, height: int, width: int, steps: int) -> dict:
@@ -111,17 +121,19 @@ def profile(row: str, height: int, width: int, steps: int) -> dict:
             for _ in range(steps):
                 jax.block_until_ready(step())
         wall_ms = (time.perf_counter() - start) * 1e3 / steps
-        events = trace_events(folder)
+        events, workers = trace_events(folder)
     per_instruction: dict[str, float] = collections.defaultdict(float)
     for e in events:
-        if e["name"] in categories:
+        if e["name"] in categories and (e.get("pid"), e.get("tid")) in workers:
             per_instruction[e["name"]] += e.get("dur", 0.0) / 1e3 / steps
     per_category: dict[str, float] = collections.defaultdict(float)
     for name, ms in per_instruction.items():
         per_category[categories[name]] += ms
     top = sorted(per_instruction.items(), key=lambda kv: -kv[1])[:15]
-    return {"row": row, "shape": f"{height}x{width}", "wall_ms_per_step": wall_ms,
-            "summed_ms_per_step": sum(per_instruction.values()),
+    traced = sum(per_instruction.values())
+    per_category["untraced (convolutions)"] = max(0.0, wall_ms * len(workers) - traced)
+    return {"row": row, "shape": f"{height}x{width}", "wall_ms_per_step": wall_ms, "worker_threads": len(workers),
+            "summed_ms_per_step": traced + per_category["untraced (convolutions)"],
             "categories_ms": dict(sorted(per_category.items(), key=lambda kv: -kv[1])),
             "top_instructions_ms": [(name, categories[name], ms) for name, ms in top]}
 
@@ -141,7 +153,7 @@ def main(argv=None) -> int:
         results.append(result)
         total = result["summed_ms_per_step"]
         print(f"\n{row} {args.shape}: wall {result['wall_ms_per_step']:.0f} ms per step (under the "
-              f"profiler), instructions summed {total:.0f} ms")
+              f"profiler) x {result['worker_threads']} worker threads = {total:.0f} thread-ms")
         for category, ms in result["categories_ms"].items():
             print(f"  {category:20s} {ms:8.1f} ms  {ms / total:6.1%}")
         print("  most expensive instructions:")
