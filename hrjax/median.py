@@ -1,7 +1,7 @@
 """The median along the last axis by bisection on the values' bit patterns, without a sort.
 
-``jnp.median`` sorts. XLA's CPU sort of a depth map is slow (hundreds of ns per element), and the
-train step takes two per-example medians of the depth (the augmentation's scene scale and a
+``jnp.median`` sorts, XLA's CPU sort is slow (docs/performance.md has the numbers), and the train
+step takes two per-example medians of the depth (the augmentation's scene scale and a
 diagnostic). An order statistic needs no sort: the k-th smallest value is the smallest v with at
 least k + 1 values <= v, and bisecting v over the integers that order the floats like their
 values takes as many counting passes as the float has bits. The result equals ``jnp.median``'s

@@ -1,7 +1,6 @@
 """The CPU scale of the Table III study (benchmarks/ablation.py): quarter-width networks at 64x192
-on the synthetic world, 1000 steps, so that the 31 runs of the whole table take about three hours on
-2 cores. At 32x96 the encoder's last feature map is 1x3 and the single-PoseNet row's depth
-saturated at the disparity bound within 100 steps (docs/results.md, section 3)."""
+on the synthetic world, 1000 steps, sized so that the whole table runs in an afternoon on 2 cores
+(docs/results.md, section 3, has the times and why not 32x96)."""
 
 from hrjax.config import AugmentConfig, Config, DataConfig, ModelConfig, OptimConfig, TrainConfig
 
