@@ -1,8 +1,8 @@
 """A short regression check that the method learns (benchmarks/stability.py has the evidence).
 
-500 steps of ``cpu_ablation`` shrunk to 32x96 (quarter-width networks, M = 2, augmentation on) with
-the shipped defaults must bring the held-out depth error well below a constant depth's, and the depth maps
-must not be flat. With the paper text's literal loss weights (alpha_2 = 0.1 for L^GC) the
+500 steps of ``cpu_ablation`` shrunk to 32x96 (quarter-width networks, M = 2, augmentation on)
+with the shipped defaults must bring the held-out depth error well below a constant depth's, and
+the depth maps must not be flat. With the paper text's literal loss weights (alpha_2 = 0.1 for L^GC) the
 DepthNet collapsed to flat maps within 250 steps and stayed at the constant-depth error.
 """
 
