@@ -37,6 +37,7 @@ class Predictor:
     batch_size: int = 4
 
     def __post_init__(self):
+        import jax.numpy as jnp
         from flax import nnx
 
         from hrjax import xla_options
@@ -54,7 +55,8 @@ class Predictor:
         def poses_fn(state, target, reference, K):
             model = nnx.merge(graphdef, state)
             tgt_depth = 1.0 / model.depth_net(target)[0]
-            return refine_poses(list(model.pose_nets), target, reference, tgt_depth, K, order=order)[-1]
+            levels = refine_poses(list(model.pose_nets), target, reference, tgt_depth, K, order=order)
+            return jnp.stack(levels, axis=1)  # (B, M, 4, 4)
 
         self._depth = xla_options.jit(depth_fn)
         self._poses = xla_options.jit(poses_fn)
@@ -113,9 +115,15 @@ class Predictor:
         """(B, H, W, 3) images -> (B, H, W) float32 depth of the finest scale (1 / disparity)."""
         return self._batched(self._depth, self._check(images, "predict_depth"))
 
-    def predict_poses(self, target, reference, K) -> np.ndarray:
+    def predict_poses(self, target, reference, K, *, level: int | None = None) -> np.ndarray:
         """(B, 4, 4) T_ref_from_tgt from the whole PoseNet chain (virtual views use the target's
-        predicted depth). target, reference (B, H, W, 3); K (B, 3, 3) at the network size."""
+        predicted depth). target, reference (B, H, W, 3); K (B, 3, 3) at the network size.
+
+        level: the pose after PoseNet ``level`` (1..M) of the chain instead of the last.
+        """
+        levels = self.config.model.num_pose_nets
+        if level is not None and not 1 <= level <= levels:
+            raise HrjaxError(f"predict_poses: level {level} is not one of 1..{levels}")
         target = self._check(target, "predict_poses target")
         reference = self._check(reference, "predict_poses reference")
         K = np.asarray(K, np.float32)
@@ -123,7 +131,7 @@ class Predictor:
             raise HrjaxError(
                 f"predict_poses: {len(target)} targets, {len(reference)} references, K {K.shape}"
             )
-        return self._batched(self._poses, target, reference, K)
+        return self._batched(self._poses, target, reference, K)[:, (level or levels) - 1]
 
 
 def jax_structure(tree):

@@ -103,6 +103,12 @@ def test_poses_are_the_whole_chain_with_the_target_depth(workdir, predictor):
     assert np.abs(np.asarray(chain[0]) - np.asarray(chain[-1])).max() > 1e-7
     np.testing.assert_allclose(T[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2), np.tile(np.eye(3), (3, 1, 1)),
                                atol=1e-5)
+    # Each level on request: level M is the default, level 1 the first PoseNet's pose.
+    for level, expected in enumerate(chain, 1):
+        np.testing.assert_allclose(predictor.predict_poses(target, reference, K, level=level),
+                                   np.asarray(expected), atol=1e-5)
+    with pytest.raises(HrjaxError, match="level 0 is not one of 1..2"):
+        predictor.predict_poses(target, reference, K, level=0)
 
 
 @pytest.mark.slow
