@@ -16,6 +16,7 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
 
 import ablation  # noqa: E402
+import ablation_levels  # noqa: E402
 import stability  # noqa: E402
 import study  # noqa: E402
 
@@ -62,6 +63,15 @@ def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
     assert ablation_main(args) == 0
     assert "done, skipped" in capsys.readouterr().out
     assert len(json.loads((out / "results.json").read_text())) == 1
+    # Every PoseNet level of the finished M = 2 run, from its checkpoint: the last level is the
+    # pose the study scored.
+    assert ablation_levels.main(["--out", str(out)]) == 0
+    (levels,) = json.loads((out / "levels_synthetic.json").read_text())
+    assert (levels["row"], levels["seed"], levels["step"]) == ("stop_depth", 0, 2)
+    assert set(levels["levels"]) == {"1", "2"}
+    for key in ("rpe_trans", "rpe_rot"):
+        assert levels["levels"]["2"][key] == pytest.approx(entry["pose"][key], rel=1e-6)
+    assert levels["levels"]["1"] != levels["levels"]["2"]
 
 
 def ablation_main(args) -> int:
