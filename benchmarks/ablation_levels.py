@@ -43,7 +43,7 @@ def score_levels(workdir: Path) -> dict | None:
         motion = predictor.predict_poses(heldout.images[1:], heldout.images[:-1], heldout.K[1:], level=level)
         trajectory = chain_relative_poses(motion.astype(np.float64))
         metrics = trajectory_metrics(heldout.poses, trajectory)
-        scores[level] = {k: float(metrics[k]) for k in KEYS}
+        scores[str(level)] = {k: float(metrics[k]) for k in KEYS}  # str keys, as JSON writes them
     return {"step": predictor.step, "levels": scores}
 
 
@@ -94,15 +94,15 @@ def main(argv=None) -> int:
         if scored is None:
             continue
         entries.append({"row": result["row"], "seed": result["seed"], **scored})
-        last = max(scored["levels"])
+        last = str(len(scored["levels"]))
         print(f"{result['row']} seed {result['seed']} (step {scored['step']}): RPE level 1 "
-              f"{scored['levels'][1]['rpe_trans']:.4f} m, level {last} {scored['levels'][last]['rpe_trans']:.4f} m",
+              f"{scored['levels']['1']['rpe_trans']:.4f} m, level {last} {scored['levels'][last]['rpe_trans']:.4f} m",
               flush=True)
     if not entries:
         print("no finished run with M >= 2")
         return 1
     (out / f"levels_{args.world}.json").write_text(json.dumps(entries, indent=1) + "\n")
-    text = markdown(json.loads(json.dumps(entries)), args.world)  # levels keyed by str, as on disk
+    text = markdown(entries, args.world)
     (out / f"levels_{args.world}.md").write_text(text)
     print(text)
     return 0

@@ -111,15 +111,20 @@ def breakdown(paths: list[Path], height: int, width: int, repeats: int = 3) -> d
     return {key: statistics.median(values) for key, values in times.items() if values}
 
 
+def pairs_per_second(iterator, batches: int) -> float:
+    """Pairs per second of ``batches`` batches of ``iterator``, after 2 warm-up batches."""
+    for _ in range(2):
+        next(iterator)
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(iterator)
+    return batches * BATCH / (time.perf_counter() - start)
+
+
 def pipeline_rate(source, threads: int, batches: int) -> float:
-    """Pairs per second of BatchIterator with ``threads`` decoding threads, after 2 warm-up batches."""
+    """Pairs per second of BatchIterator with ``threads`` decoding threads."""
     with BatchIterator(source, BATCH, seed=0, num_threads=threads, prefetch=max(2, threads)) as it:
-        for _ in range(2):
-            next(it)
-        start = time.perf_counter()
-        for _ in range(batches):
-            next(it)
-        return batches * BATCH / (time.perf_counter() - start)
+        return pairs_per_second(it, batches)
 
 
 def grain_rate(source, threads: int, batches: int) -> float | None:
@@ -134,13 +139,7 @@ def grain_rate(source, threads: int, batches: int) -> float | None:
                .map(lambda i: source.load(int(i), bool(flips[i])))
                .batch(BATCH, batch_fn=lambda ex: {k: np.stack([e[k] for e in ex]) for k in ex[0]}))
     options = grain.ReadOptions(num_threads=threads, prefetch_buffer_size=2 * threads * BATCH)
-    iterator = iter(dataset.to_iter_dataset(options))
-    for _ in range(2):
-        next(iterator)
-    start = time.perf_counter()
-    for _ in range(batches):
-        next(iterator)
-    return batches * BATCH / (time.perf_counter() - start)
+    return pairs_per_second(iter(dataset.to_iter_dataset(options)), batches)
 
 
 def main(argv=None) -> int:
