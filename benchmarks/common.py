@@ -105,12 +105,22 @@ def _best_seconds(jitted, x, repeats: int) -> float:
 
 def jax_copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
     """Bandwidth (GB/s, read + written) of a jitted elementwise op on a buffer beyond the caches,
-    with all of XLA's threads: the memory roof of a step."""
+    with all of XLA's threads: the memory roof of a step.
+
+    The input is donated, so every call writes into the buffer it reads, as a step's fusions
+    write into XLA's preallocated temporaries; with a fresh output per call the time is mostly
+    the kernel's first touch of new pages (several times slower here)."""
     import jax
     import jax.numpy as jnp
 
-    x = jnp.ones((nbytes // 4,), jnp.float32)
-    return 2 * x.nbytes / _best_seconds(jax.jit(lambda v: v * 1.0001), x, repeats) / 1e9
+    scale = jax.jit(lambda v: v * 1.0001, donate_argnums=0)
+    x = jax.block_until_ready(scale(jnp.ones((nbytes // 4,), jnp.float32)))
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        x = jax.block_until_ready(scale(x))
+        best = min(best, time.perf_counter() - start)
+    return 2 * x.nbytes / best / 1e9
 
 
 def compiled_cost(compiled) -> tuple[float, float]:

@@ -1,14 +1,24 @@
 """The encoder's max-pool against XLA's reduce_window (values bit-identical, gradients to the
-first maximum); hrjax's BatchNorm against flax's (values, gradients, statistics, memory)."""
+first maximum); the stem convolution's space-to-depth input gradient against lax's stride-2
+convolution (float64, numerical Jacobians); hrjax's BatchNorm against flax's (values, gradients,
+statistics, memory)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from flax import nnx
+from jax.test_util import check_grads
 
-from hrjax.models.layers import BN_EPSILON, BN_MOMENTUM, BatchNorm, max_pool_3x3_s2
+from hrjax.models.layers import (
+    BN_EPSILON,
+    BN_MOMENTUM,
+    BatchNorm,
+    encoder_conv,
+    max_pool_3x3_s2,
+    space_to_depth_conv,
+    stem_conv_general_dilated,
+)
 
 
 def reference_max_pool(x):
@@ -35,6 +45,87 @@ def test_max_pool_matches_reduce_window(shape, kind):
     np.testing.assert_allclose(grad, grad_reference, atol=1e-6, rtol=0)
     # Each window sends its cotangent to exactly one input: the totals agree.
     np.testing.assert_allclose(np.sum(grad), np.sum(cotangent), rtol=1e-5)
+
+
+NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
+
+# (H, W, kernel, padding): even and odd sizes, the 7x7 stem, even kernels, asymmetric padding,
+# and paddings the outputs never read (lax.pad crops them).
+STRIDE2_CASES = [(12, 16, 7, 3), (13, 11, 7, 3), (9, 10, 3, 1), (8, 8, 4, 0), (10, 9, 5, (2, 1)),
+                 (7, 7, 1, 0), (6, 9, 2, (0, 1))]
+
+
+def _stride2_case(h, w, kernel_size, padding, channels=3, out_features=5):
+    rng = np.random.default_rng(h * 100 + w)
+    x = rng.standard_normal((2, h, w, channels))
+    kernel = rng.standard_normal((kernel_size, kernel_size, channels, out_features))
+    pad = (padding, padding) if isinstance(padding, int) else padding
+    return x, kernel, (pad, pad)
+
+
+def _lax_stride2(x, kernel, padding):
+    return jax.lax.conv_general_dilated(x, kernel, (2, 2), padding, dimension_numbers=NHWC_HWIO)
+
+
+@pytest.mark.parametrize("case", STRIDE2_CASES)
+def test_space_to_depth_conv_matches_stride2_conv(case):
+    with jax.enable_x64(True):
+        x, kernel, padding = _stride2_case(*case)
+        expected = _lax_stride2(x, kernel, padding)
+        got = jax.jit(space_to_depth_conv, static_argnums=2)(x, kernel, padding)
+        assert got.shape == expected.shape
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
+def _stem(x, kernel, padding):
+    numbers = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, NHWC_HWIO)
+    return stem_conv_general_dilated(x, kernel, (2, 2), padding, dimension_numbers=numbers)
+
+
+@pytest.mark.parametrize("case", STRIDE2_CASES)
+def test_stem_conv_values_and_gradients_match_lax(case):
+    with jax.enable_x64(True):
+        x, kernel, padding = _stride2_case(*case)
+        cotangent = np.random.default_rng(1).standard_normal(_lax_stride2(x, kernel, padding).shape)
+        value, vjp = jax.vjp(jax.jit(lambda x, k: _stem(x, k, padding)), x, kernel)
+        expected, expected_vjp = jax.vjp(lambda x, k: _lax_stride2(x, k, padding), x, kernel)
+        np.testing.assert_array_equal(value, expected)  # the forward pass is lax's own
+        x_grad, kernel_grad = vjp(cotangent)
+        expected_x_grad, expected_kernel_grad = expected_vjp(cotangent)
+        np.testing.assert_allclose(x_grad, expected_x_grad, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(kernel_grad, expected_kernel_grad)
+
+
+def test_stem_conv_gradients_match_numerical_jacobians():
+    with jax.enable_x64(True):
+        x, kernel, padding = _stride2_case(11, 10, 7, 3, channels=2, out_features=3)
+        check_grads(lambda x, k: _stem(x, k, padding), (x, kernel), order=2, modes=["rev"],
+                    atol=1e-6, rtol=1e-6)
+
+
+def test_stem_conv_passes_other_convolutions_to_lax():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((1, 9, 9, 2)).astype(np.float32)
+    kernel = rng.standard_normal((3, 3, 2, 4)).astype(np.float32)
+    numbers = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, NHWC_HWIO)
+    for strides, padding, dilation in (((1, 1), ((1, 1), (1, 1)), None), ((2, 2), "SAME", None),
+                                       ((2, 2), ((1, 1), (1, 1)), (2, 2))):
+        got = stem_conv_general_dilated(x, kernel, strides, padding, rhs_dilation=dilation,
+                                        dimension_numbers=numbers)
+        expected = jax.lax.conv_general_dilated(x, kernel, strides, padding, rhs_dilation=dilation,
+                                                dimension_numbers=numbers)
+        np.testing.assert_array_equal(got, expected)
+
+
+def test_encoder_stem_input_gradient_matches_plain_conv():
+    """The nnx.Conv of the encoders' stem: same output and input gradient as with lax's conv."""
+    stem = encoder_conv(6, 8, 7, 2, 3, rngs=nnx.Rngs(0), conv_general_dilated=stem_conv_general_dilated)
+    plain = encoder_conv(6, 8, 7, 2, 3, rngs=nnx.Rngs(0))
+    x = np.random.default_rng(2).standard_normal((2, 32, 48, 6)).astype(np.float32)
+    np.testing.assert_array_equal(stem(x), plain(x))
+    grad = jax.jit(jax.grad(lambda x: jnp.sum(jnp.tanh(stem(x)))))(x)
+    expected = jax.grad(lambda x: jnp.sum(jnp.tanh(plain(x))))(x)
+    np.testing.assert_allclose(grad, expected, rtol=1e-5, atol=1e-5)
 
 
 def _batch_norms(features: int, axis_name=None):

@@ -10,6 +10,8 @@ import jax.numpy as jnp
 from flax import nnx
 from jax.typing import ArrayLike
 
+from hrjax.kernels.dispatch import on_cpu
+
 # BatchNorm as in torchvision: torch momentum 0.1 updates running = 0.9 running + 0.1 batch,
 # which is flax momentum 0.9.
 BN_MOMENTUM = 0.9
@@ -40,7 +42,8 @@ def _pad_pairs(padding: int) -> tuple[tuple[int, int], tuple[int, int]]:
 
 
 def encoder_conv(
-    in_features: int, out_features: int, kernel_size: int, stride: int, padding: int, *, rngs: nnx.Rngs
+    in_features: int, out_features: int, kernel_size: int, stride: int, padding: int, *, rngs: nnx.Rngs,
+    conv_general_dilated=jax.lax.conv_general_dilated,
 ) -> nnx.Conv:
     """A bias-free convolution with explicit symmetric zero padding (torchvision ResNet)."""
     return nnx.Conv(
@@ -51,6 +54,7 @@ def encoder_conv(
         padding=_pad_pairs(padding),
         use_bias=False,
         kernel_init=_kaiming_normal_fan_out,
+        conv_general_dilated=conv_general_dilated,
         rngs=rngs,
     )
 
@@ -69,6 +73,97 @@ def decoder_conv(
         bias_init=_uniform(1.0 / math.sqrt(in_features * kernel_size * kernel_size)),
         rngs=rngs,
     )
+
+
+_NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
+
+
+def _direct_stride2_conv(x, kernel, padding):
+    return jax.lax.conv_general_dilated(x, kernel, (2, 2), padding, dimension_numbers=_NHWC_HWIO)
+
+
+def space_to_depth_conv(x: ArrayLike, kernel: ArrayLike, padding) -> jax.Array:
+    """A stride-2 convolution written as a stride-1 one on 2x2 blocks of pixels.
+
+    (B, H, W, C) x (kh, kw, C, O) with ``padding`` ((top, bottom), (left, right)) -> the same
+    (B, Ho, Wo, O) as ``lax.conv_general_dilated(x, kernel, (2, 2), padding)``: the input's 2x2
+    blocks become 4C channels and the kernel, zero-padded to even size, a (kh/2, kw/2) kernel on
+    them. Its input gradient is a plain stride-1 convolution, where the direct form's is a
+    convolution of a zero-dilated cotangent.
+    """
+    x, kernel = jnp.asarray(x), jnp.asarray(kernel)
+    batch, height, width, channels = x.shape
+    kh, kw, _, out_features = kernel.shape
+    (top, bottom), (left, right) = padding
+    half_kh, half_kw = (kh + 1) // 2, (kw + 1) // 2
+    out_h = (height + top + bottom - kh) // 2 + 1
+    out_w = (width + left + right - kw) // 2 + 1
+    # Exactly the rows and columns the outputs read, plus the zero ones the even kernel adds
+    # (lax.pad crops when that is fewer than the padding asked for).
+    padded_h, padded_w = 2 * (out_h - 1 + half_kh), 2 * (out_w - 1 + half_kw)
+    zero = jnp.zeros((), x.dtype)
+    x = jax.lax.pad(x, zero, ((0, 0, 0), (top, padded_h - height - top, 0),
+                              (left, padded_w - width - left, 0), (0, 0, 0)))
+    blocks = x.reshape(batch, padded_h // 2, 2, padded_w // 2, 2, channels)
+    blocks = blocks.transpose(0, 1, 3, 2, 4, 5).reshape(batch, padded_h // 2, padded_w // 2, 4 * channels)
+    kernel = jnp.pad(kernel, ((0, 2 * half_kh - kh), (0, 2 * half_kw - kw), (0, 0), (0, 0)))
+    kernel = kernel.reshape(half_kh, 2, half_kw, 2, channels, out_features)
+    kernel = kernel.transpose(0, 2, 1, 3, 4, 5).reshape(half_kh, half_kw, 4 * channels, out_features)
+    return jax.lax.conv_general_dilated(blocks, kernel, (1, 1), "VALID", dimension_numbers=_NHWC_HWIO)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _stem_conv(x, kernel, padding):
+    return _direct_stride2_conv(x, kernel, padding)
+
+
+def _stem_conv_fwd(x, kernel, padding):
+    return _direct_stride2_conv(x, kernel, padding), (x, kernel)
+
+
+def _stem_conv_bwd(padding, residuals, cotangent):
+    x, kernel = residuals
+
+    def input_grad(use_blocks):
+        conv = space_to_depth_conv if use_blocks else _direct_stride2_conv
+        return lambda x, kernel, cotangent: jax.vjp(lambda x: conv(x, kernel, padding), x)[1](cotangent)[0]
+
+    # XLA's CPU convolutions run the direct form's input gradient 2-3x slower (a 7x7 kernel on
+    # 6 channels at 128x416: see docs/performance.md); GPUs and TPUs keep the direct form.
+    x_grad = on_cpu(input_grad(True), input_grad(False))(x, kernel, cotangent)
+    kernel_grad = jax.vjp(lambda kernel: _direct_stride2_conv(x, kernel, padding), kernel)[1](cotangent)[0]
+    return x_grad, kernel_grad
+
+
+_stem_conv.defvjp(_stem_conv_fwd, _stem_conv_bwd)
+
+
+def stem_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                              dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
+    """``lax.conv_general_dilated`` for ``nnx.Conv`` whose input gradient, for an undilated
+    stride-2 NHWC convolution with explicit padding, is that of ``space_to_depth_conv``.
+
+    Values and the kernel gradient are the direct convolution's; anything else goes to lax.
+    The encoders' 7x7 stems use it: a PoseNet after the first takes a warped view whose gradient
+    reaches the earlier PoseNets and the depth.
+    """
+    lhs, rhs = jnp.asarray(lhs), jnp.asarray(rhs)
+    plain = (
+        tuple(window_strides) == (2, 2)
+        and lhs.ndim == 4
+        and not isinstance(padding, str)
+        and all(d in (None, 1) or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
+        and feature_group_count == 1
+        and precision is None
+        and all(v is None for v in kwargs.values())
+        and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC_HWIO)
+    )
+    if not plain:
+        return jax.lax.conv_general_dilated(
+            lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
+            dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
+            precision=precision, **kwargs)
+    return _stem_conv(lhs, rhs, tuple((int(lo), int(hi)) for lo, hi in padding))
 
 
 @functools.partial(jax.checkpoint, static_argnums=(5,))

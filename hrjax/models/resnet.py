@@ -12,7 +12,7 @@ from flax import nnx
 from jax.typing import ArrayLike
 
 from hrjax.errors import HrjaxError
-from hrjax.models.layers import batch_norm, encoder_conv, max_pool_3x3_s2, scaled_channels
+from hrjax.models.layers import batch_norm, encoder_conv, max_pool_3x3_s2, scaled_channels, stem_conv_general_dilated
 
 # Channels of the five features of torchvision's resnet18 (conv1, layer1..layer4).
 RESNET18_CHANNELS = (64, 64, 128, 256, 512)
@@ -69,7 +69,8 @@ class ResNet18Encoder(nnx.Module):
         channels = tuple(scaled_channels(c, width) for c in RESNET18_CHANNELS)
         self.in_channels = in_channels
         self.num_channels = channels
-        self.conv1 = encoder_conv(in_channels, channels[0], 7, 2, 3, rngs=rngs)
+        self.conv1 = encoder_conv(in_channels, channels[0], 7, 2, 3, rngs=rngs,
+                                  conv_general_dilated=stem_conv_general_dilated)
         self.bn1 = batch_norm(channels[0], bn_axis_name=bn_axis_name, rngs=rngs)
 
         def layer(in_features: int, out_features: int, stride: int) -> nnx.List:
