@@ -117,6 +117,16 @@ def test_stem_conv_passes_other_convolutions_to_lax():
         np.testing.assert_array_equal(got, expected)
 
 
+@pytest.mark.parametrize("platform, lhs_dilation", [("cpu", "[1, 1]"), ("cuda", "[2, 2]"), ("tpu", "[2, 2]")])
+def test_stem_input_gradient_form_per_platform(platform, lhs_dilation):
+    """CPU takes the block form (no zero-dilated cotangent); GPU and TPU keep lax's direct form."""
+    x, kernel = jnp.ones((2, 32, 48, 6)), jnp.ones((7, 7, 6, 8))
+    input_grad = jax.grad(lambda x: jnp.sum(_stem(x, kernel, ((3, 3), (3, 3)))))
+    text = jax.jit(input_grad).trace(x).lower(lowering_platforms=(platform,)).as_text()
+    assert text.count("stablehlo.convolution") == 1
+    assert f"lhs_dilate = {lhs_dilation}" in text
+
+
 def test_encoder_stem_input_gradient_matches_plain_conv():
     """The nnx.Conv of the encoders' stem: same output and input gradient as with lax's conv."""
     stem = encoder_conv(6, 8, 7, 2, 3, rngs=nnx.Rngs(0), conv_general_dilated=stem_conv_general_dilated)
