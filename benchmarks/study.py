@@ -267,9 +267,13 @@ def plot(table: dict, world: str, steps: int, path: Path, baselines: dict | None
         for n_i, n in enumerate(names):
             values = table[n][key].values if key in table[n] else []
             ax.plot([n_i] * len(values), values, "k.", ms=3)
+        lines = [pose[key] for pose in (baselines or {}).values() if key in pose]
         for b_i, (bname, pose) in enumerate((baselines or {}).items()):
             if key in pose:
                 ax.axhline(pose[key], ls="--", lw=1, color=f"C{b_i + 1}", label=bname)
+        finite = [m for m in means if m > 0 and math.isfinite(m)]
+        if finite and lines and max(lines) > 10 * max(finite):
+            ax.set_yscale("log")  # a far baseline (zero motion) would flatten the bars
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
         ax.set_title(key, fontsize=9)
