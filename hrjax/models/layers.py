@@ -128,8 +128,8 @@ def _stem_conv_bwd(padding, residuals, cotangent):
         conv = space_to_depth_conv if use_blocks else _direct_stride2_conv
         return lambda x, kernel, cotangent: jax.vjp(lambda x: conv(x, kernel, padding), x)[1](cotangent)[0]
 
-    # XLA's CPU convolutions run the direct form's input gradient 2-3x slower (a 7x7 kernel on
-    # 6 channels at 128x416: see docs/performance.md); GPUs and TPUs keep the direct form.
+    # XLA's CPU convolutions run the direct form's input gradient several times slower than the
+    # block form's (docs/performance.md); GPUs and TPUs keep the direct form.
     x_grad = on_cpu(input_grad(True), input_grad(False))(x, kernel, cotangent)
     kernel_grad = jax.vjp(lambda kernel: _direct_stride2_conv(x, kernel, padding), kernel)[1](cotangent)[0]
     return x_grad, kernel_grad
@@ -152,7 +152,7 @@ def stem_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=No
         tuple(window_strides) == (2, 2)
         and lhs.ndim == 4
         and not isinstance(padding, str)
-        and all(d in (None, 1) or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
+        and all(d is None or all(v == 1 for v in d) for d in (lhs_dilation, rhs_dilation))
         and feature_group_count == 1
         and precision is None
         and all(v is None for v in kwargs.values())
