@@ -53,7 +53,10 @@ def input_grad_row(height: int, width: int, repeats: int) -> Row:
     def input_grad(conv):
         return xla_options.jit(lambda x, k, g: jax.vjp(lambda x: conv(x, k, PADDING), x)[1](g)[0])
 
-    blocks, direct = input_grad(layers.space_to_depth_conv), input_grad(layers._direct_stride2_conv)
+    def direct_conv(x, kernel, padding):
+        return jax.lax.conv_general_dilated(x, kernel, (2, 2), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    blocks, direct = input_grad(layers.space_to_depth_conv), input_grad(direct_conv)
     np.testing.assert_allclose(blocks(x, kernel, cotangent), direct(x, kernel, cotangent), rtol=1e-4, atol=1e-3)
     fns = [lambda: blocks(x, kernel, cotangent), lambda: direct(x, kernel, cotangent)]
     if torch is not None:
@@ -62,12 +65,11 @@ def input_grad_row(height: int, width: int, repeats: int) -> Row:
         shape = (2 * BATCH, 6, height, width)
         fns.append(lambda: torch.nn.grad.conv2d_input(shape, weight, grad_out, stride=2, padding=3))
     times = time_interleaved(fns, warmup=2, repeats=3 * repeats)
-    extra = {"torch_ms": times[2]} if torch is not None else {}
-    if torch is not None:
-        print(f"stem input gradient {2 * BATCH}x{height}x{width}x6 -> 64: space-to-depth {times[0]:.1f} ms, "
-              f"direct {times[1]:.1f} ms, torch conv2d_input {times[2]:.1f} ms")
+    torch_ms = times[2] if torch is not None else float("nan")
+    print(f"stem input gradient {2 * BATCH}x{height}x{width}x6 -> 64: space-to-depth {times[0]:.1f} ms, "
+          f"direct {times[1]:.1f} ms, torch conv2d_input {torch_ms:.1f} ms")
     return Row("stem/input_grad", f"{2 * BATCH}x{height}x{width}x6", times[0], times[1],
-               reference="direct (lax)", extra=extra)
+               reference="direct (lax)", extra={"torch_ms": torch_ms})
 
 
 def step_row(spec: str, height: int, width: int, repeats: int) -> Row:
