@@ -4,9 +4,10 @@ The machinery of ``ablation.py`` (the paper's Table III at CPU scale) and ``stab
 causes of the training collapse). A run is one (row, seed, world, steps): it trains in
 ``OUT/runs/<world>/<row>/seed<seed>`` (checkpoints there, so an interrupted run resumes), is
 evaluated on the held-out set every ``--eval-every`` steps, and is appended to
-``OUT/results.json`` when it finishes; a rerun skips what is there. ``OUT/results.md`` (mean +-
-standard deviation over seeds), ``OUT/results.png`` (bars with error bars) and ``OUT/curves.png``
-(held-out abs_rel / RPE against the step) are rewritten from the JSON after every run.
+``OUT/results.json`` when it finishes; a rerun skips what is there. ``OUT/results_<world>_<steps>.md``
+(mean +- standard deviation over seeds, the steps' differences, the held-out curves' medians),
+``.png`` beside it (bars with error bars) and ``OUT/curves_<world>_<steps>.png`` (held-out
+abs_rel / RPE against the step) are rewritten from the JSON after every run.
 
 Worlds:
   synthetic  train on the rendered street (4 drives), score on a drive of another world seed
@@ -250,6 +251,36 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
     return "\n".join(lines) + "\n"
 
 
+def curve_markdown(results: list[dict], rows: Sequence[str], world: str, steps: int, key: str) -> str:
+    """Held-out ``key`` at every evaluation step of each row: median over seeds [min, max].
+
+    Shows when the runs of a row learn, not only where they end: a mean at the last step mixes
+    runs that have converged with runs that have not yet.
+    """
+    curves = {}
+    for name in rows:
+        entries = [e for e in results if e["row"] == name and e["world"] == world and e["steps"] == steps]
+        by_step: dict[int, list[float]] = {}
+        for e in entries:
+            seen = set()
+            for point in e["curve"]:  # a resumed run can log a step twice: count it once
+                if point["step"] > 0 and point["step"] not in seen and f"eval/{key}" in point:
+                    seen.add(point["step"])
+                    by_step.setdefault(point["step"], []).append(point[f"eval/{key}"])
+        if by_step:
+            curves[name] = by_step
+    if not curves:
+        return ""
+    step_list = sorted({s for by_step in curves.values() for s in by_step})
+    lines = [f"Held-out `{key}` during training (median over seeds [min, max]):", "",
+             "| row | " + " | ".join(f"step {s}" for s in step_list) + " |", "|---" * (len(step_list) + 1) + "|"]
+    for name, by_step in curves.items():
+        cells = [f"{np.median(v):.3f} [{min(v):.3f}, {max(v):.3f}]" if (v := by_step.get(s)) else "-"
+                 for s in step_list]
+        lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(table: dict, world: str, steps: int, path: Path, baselines: dict | None = None) -> None:
     import matplotlib
 
@@ -319,6 +350,9 @@ def write_report(out: Path, results: list[dict], rows: dict[str, Row], world: st
     table = summarize(results, names, world, steps)
     baselines = kitti06_baselines(out) if world == "kitti06" else None
     text = markdown(table, world, steps, rows, baselines, compare)
+    for key in ("abs_rel", "rpe_trans") if world == "synthetic" else ("rpe_trans", "rpe_rot"):
+        curve = curve_markdown(results, names, world, steps, key)
+        text += "\n" + curve if curve else ""
     report = out / f"results_{world}_{steps}.md"
     report.write_text((f"# {title}\n\n" if title else "") + text)
     plot(table, world, steps, out / f"results_{world}_{steps}.png", baselines)

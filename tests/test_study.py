@@ -79,6 +79,24 @@ def ablation_main(args) -> int:
                       default_steps=2, default_seeds=(0,), default_out="unused", compare=ablation.COMPARE)
 
 
+def test_curve_markdown_takes_median_and_range_over_seeds_once_per_step():
+    def entry(row, seed, values):
+        curve = [{"step": 0, "eval/rpe_trans": 9.0}]  # untrained: not a column
+        curve += [{"step": 10 * (i + 1), "eval/rpe_trans": v} for i, v in enumerate(values)]
+        return {"row": row, "seed": seed, "world": "synthetic", "steps": 20, "curve": curve}
+
+    results = [entry("a", 0, [1.0, 0.5]), entry("a", 1, [3.0, 0.1]), entry("a", 2, [2.0, 0.2]),
+               entry("b", 0, [0.7, 0.6]), entry("a", 0, [5.0, 5.0]) | {"steps": 30}]
+    results[0]["curve"].insert(2, {"step": 10, "eval/rpe_trans": 1.0})  # a resumed run logs step 10 twice
+    text = study.curve_markdown(results, ["a", "b", "c"], "synthetic", 20, "rpe_trans")
+    lines = text.splitlines()
+    assert lines[2] == "| row | step 10 | step 20 |"
+    assert lines[4] == "| `a` | 2.000 [1.000, 3.000] | 0.200 [0.100, 0.500] |"
+    assert lines[5] == "| `b` | 0.700 [0.700, 0.700] | 0.600 [0.600, 0.600] |"
+    assert len(lines) == 6  # no line for "c", which has no runs
+    assert study.curve_markdown(results, ["c"], "synthetic", 20, "rpe_trans") == ""
+
+
 def test_kitti06_world_and_its_baselines(kitti_samples, tmp_path, monkeypatch):
     """51 real frames of KITTI odometry 06 (a straight 59.9 m drive): constant velocity along the
     optical axis scores ATE 0.057 m, RPE 0.026 m / 0.08 deg after a 7-DoF alignment."""
