@@ -243,7 +243,11 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
                 paired_se = float(np.std(paired, ddof=1) / math.sqrt(len(paired))) if len(paired) > 1 else math.nan
                 exceeds = (se > 0 and abs(mb - ma) > 2 * se) or (
                     paired_se > 0 and abs(float(np.mean(paired))) > 2 * paired_se)
-                cell = f"{mb - ma:+.4f} (SE {se:.4f}; paired {paired_se:.4f})"
+                if len(paired) == min(na, nb) == max(na, nb):
+                    cell = f"{mb - ma:+.4f} (SE {se:.4f}; paired {paired_se:.4f})"
+                else:  # the rows have different seeds: the paired mean is over the shared ones
+                    cell = (f"{mb - ma:+.4f} (SE {se:.4f}; paired over {len(paired)} seeds "
+                            f"{float(np.mean(paired)):+.4f}, SE {paired_se:.4f})")
                 cells.append(f"**{cell}**" if exceeds else cell)
             lines.append(f"| `{a}` -> `{b}` | " + " | ".join(cells) + " |")
     lines += ["", "Rows:", ""] + [f"- `{name}`: {rows[name].description} (`{' '.join(rows[name].overrides) or 'base'}`)"

@@ -97,6 +97,26 @@ def test_curve_markdown_takes_median_and_range_over_seeds_once_per_step():
     assert study.curve_markdown(results, ["c"], "synthetic", 20, "rpe_trans") == ""
 
 
+def test_markdown_step_differences_unpaired_and_paired_by_seed():
+    def entry(row, seed, abs_rel):
+        return {"row": row, "seed": seed, "world": "synthetic", "steps": 20,
+                "depth": {"abs_rel": abs_rel}, "pose": {}}
+
+    results = [entry("a", 0, 0.10), entry("a", 1, 0.20), entry("a", 2, 0.30),
+               entry("b", 0, 0.11), entry("b", 1, 0.21), entry("b", 2, 0.32),
+               entry("c", 0, 0.50), entry("c", 1, 0.70)]
+    table = study.summarize(results, ["a", "b", "c"], "synthetic", 20)
+    rows = {n: study.Row(n, (), n) for n in "abc"}
+    text = study.markdown(table, "synthetic", 20, rows, compare=[("a", "b"), ("a", "c")])
+    cells = {line.split(" | ")[0]: line.split(" | ")[1] for line in text.splitlines() if "` -> `" in line}
+    # a -> b: +0.0133 in the mean, unpaired SE sqrt((0.1^2 + 0.105^2) / 3) = 0.0837 (nothing near
+    # two of it), paired differences 0.01, 0.01, 0.02: SE 0.0033, and 0.0133 exceeds two of that.
+    assert cells["| `a` -> `b`"] == "**+0.0133 (SE 0.0837; paired 0.0033)**"
+    # a -> c over different seeds: the mean difference is of all seeds (0.6 - 0.2), the paired one
+    # of the shared seeds 0 and 1 (0.4, 0.5: +0.45, SE 0.05), and named as such.
+    assert cells["| `a` -> `c`"] == "**+0.4000 (SE 0.1155; paired over 2 seeds +0.4500, SE 0.0500)**"
+
+
 def test_kitti06_world_and_its_baselines(kitti_samples, tmp_path, monkeypatch):
     """51 real frames of KITTI odometry 06 (a straight 59.9 m drive): constant velocity along the
     optical axis scores ATE 0.057 m, RPE 0.026 m / 0.08 deg after a 7-DoF alignment."""
