@@ -169,6 +169,11 @@ def save_results(out: Path, results: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+def _entries(results: list[dict], row: str, world: str, steps: int) -> list[dict]:
+    """The runs of one row of one study (world and steps)."""
+    return [e for e in results if e["row"] == row and e["world"] == world and e["steps"] == steps]
+
+
 def _value(entry: dict, key: str) -> float:
     return entry["depth"].get(key, entry["pose"].get(key, math.nan))
 
@@ -187,7 +192,7 @@ def summarize(results: list[dict], rows: Sequence[str], world: str, steps: int) 
     """{row: {metric: Summary}} over the seeds of each row."""
     table = {}
     for name in rows:
-        entries = [e for e in results if e["row"] == name and e["world"] == world and e["steps"] == steps]
+        entries = _entries(results, name, world, steps)
         if not entries:
             continue
         table[name] = {}
@@ -243,7 +248,7 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
                 paired_se = float(np.std(paired, ddof=1) / math.sqrt(len(paired))) if len(paired) > 1 else math.nan
                 exceeds = (se > 0 and abs(mb - ma) > 2 * se) or (
                     paired_se > 0 and abs(float(np.mean(paired))) > 2 * paired_se)
-                if len(paired) == min(na, nb) == max(na, nb):
+                if table[a][key].seeds == table[b][key].seeds:
                     cell = f"{mb - ma:+.4f} (SE {se:.4f}; paired {paired_se:.4f})"
                 else:  # the rows have different seeds: the paired mean is over the shared ones
                     cell = (f"{mb - ma:+.4f} (SE {se:.4f}; paired over {len(paired)} seeds "
@@ -263,7 +268,7 @@ def curve_markdown(results: list[dict], rows: Sequence[str], world: str, steps: 
     """
     curves = {}
     for name in rows:
-        entries = [e for e in results if e["row"] == name and e["world"] == world and e["steps"] == steps]
+        entries = _entries(results, name, world, steps)
         by_step: dict[int, list[float]] = {}
         for e in entries:
             seen = set()
@@ -329,7 +334,7 @@ def plot_curves(results: list[dict], rows: Sequence[str], world: str, steps: int
     keys = [k for k in ("abs_rel", "rpe_trans", "rpe_rot") if world == "synthetic" or k != "abs_rel"]
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     for color, name in enumerate(rows):
-        entries = [e for e in results if e["row"] == name and e["world"] == world and e["steps"] == steps]
+        entries = _entries(results, name, world, steps)
         for ax, key in zip(axes[0], keys):
             for i, e in enumerate(entries):
                 points = [(c["step"], c.get(f"eval/{key}", math.nan)) for c in e["curve"]]
@@ -347,8 +352,7 @@ def plot_curves(results: list[dict], rows: Sequence[str], world: str, steps: int
 
 def write_report(out: Path, results: list[dict], rows: dict[str, Row], world: str, steps: int,
                  compare: Sequence[tuple[str, str]] = (), title: str = "") -> None:
-    names = [n for n in rows if any(e["row"] == n and e["world"] == world and e["steps"] == steps
-                                    for e in results)]
+    names = [n for n in rows if _entries(results, n, world, steps)]
     if not names:
         return
     table = summarize(results, names, world, steps)
