@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -19,6 +22,81 @@ if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
 os.environ["HRJAX_COMPILATION_CACHE"] = "0"
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_folder(tmp_path_factory, name: str, build: Callable[[Path], None]) -> Path:
+    """A folder made once per test run and shared by its pytest-xdist workers.
+
+    The first worker to ask runs ``build(folder)`` under a file lock; the others wait and reuse
+    it. A build that fails leaves no folder behind, so the next one asking tries again.
+    """
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's folder, above the workers' own
+    folder = base / name
+    with open(base / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (folder / ".complete").exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            try:
+                build(folder)
+            except BaseException:
+                shutil.rmtree(folder, ignore_errors=True)
+                raise
+            (folder / ".complete").touch()
+    return folder
+
+
+# The trained run of the integration tier: cpu_test as `hrjax demo` trains it, two steps, a
+# held-out evaluation before the first step and after each.
+TRAINED_RUN_STEPS = 2
+TRAINED_RUN_TEST_FRAMES = 6
+
+
+def trained_run_config(*overrides: str):
+    """The config the shared trained run was trained with (``hrjax demo --config cpu_test``)."""
+    from hrjax.commands.demo import demo_config
+
+    return demo_config("cpu_test", list(overrides), TRAINED_RUN_STEPS, TRAINED_RUN_TEST_FRAMES, eval_every=1)
+
+
+@pytest.fixture(scope="session")
+def synthetic_world(tmp_path_factory) -> Path:
+    """cpu_test's synthetic world: its training drive at ``root`` and its held-out drive beside
+    it, rendered once per test run (``data.root=<this>``)."""
+
+    def build(folder: Path) -> None:
+        from hrjax.eval.heldout import heldout_set
+        from hrjax.train.loop import ensure_synthetic
+
+        config = trained_run_config(f"data.root={folder / 'synthetic'}")
+        ensure_synthetic(config, folder)
+        heldout_set(config, folder)  # renders the held-out drive
+
+    return shared_folder(tmp_path_factory, "synthetic_world", build) / "synthetic"
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory, synthetic_world) -> Path:
+    """A work directory as ``hrjax demo --config cpu_test --steps 2 --eval-every 1`` trains it
+    (config.json, checkpoints/2, metrics.jsonl with held-out evaluations at steps 0, 1, 2), and
+    ``final_state.npz``: the trained parameters and BatchNorm statistics as training left them.
+    Trained once per test run, in-process. Copy it before changing it."""
+
+    def build(folder: Path) -> None:
+        import numpy as np
+
+        from hrjax.train.checkpoint import flatten_state
+        from hrjax.train.loop import train
+
+        config = trained_run_config(f"data.root={synthetic_world}")
+        result = train(config, folder / "run", progress=False)
+        arrays = {f"params/{k}": v for k, v in flatten_state(result.state.params).items()}
+        arrays.update({f"batch_stats/{k}": v for k, v in flatten_state(result.state.batch_stats).items()})
+        np.savez(folder / "final_state.npz", **{k: np.asarray(v) for k, v in arrays.items()})
+
+    return shared_folder(tmp_path_factory, "trained_run", build) / "run"
 
 
 def _implementations() -> list:

@@ -190,7 +190,7 @@ def test_gradients_reach_pose_nets_and_weights_only(filler):
     np.testing.assert_allclose(g_wq, 2 - rot * np.exp(-w_q), rtol=1e-4)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_gradient_check_float64():
     config = dataclasses.replace(CONFIG, filler="telea")
     with jax.enable_x64(True):
@@ -249,7 +249,7 @@ def test_gate_follows_enabled_start_step_and_probability():
 # --- with the real networks ---------------------------------------------------------------------
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_hr_model_gradients_reach_pose_nets_and_weights_not_the_depth_net():
     from flax import nnx
 
@@ -319,7 +319,7 @@ def test_relative_translation_makes_the_view_independent_of_the_depth_scale(fill
     assert np.abs(np.asarray(view_ac) - np.asarray(view_a1)).max() > 0.05
 
 
-@pytest.mark.slow  # renders 12 synthetic frames
+@pytest.mark.integration  # renders 12 synthetic frames
 def test_default_ranges_keep_most_of_a_synthetic_view_and_the_official_ones_do_not():
     """On synthetic street frames with exact depth, the default (relative) ranges keep at least
     85 % of an augmented view's pixels hit on average; the official absolute ranges at the

@@ -71,7 +71,7 @@ WORKER = textwrap.dedent(
 )
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_telea_augmentation_under_shard_map(tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(WORKER)

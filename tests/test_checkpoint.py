@@ -95,7 +95,7 @@ def test_keeps_the_newest_k(tmp_path):
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["4", "5"]
 
 
-@pytest.mark.slow  # builds HRModels eagerly (about 15 s on 2 busy cores)
+@pytest.mark.integration  # builds HRModels eagerly
 def test_mismatched_model_is_a_clear_error(tmp_path):
     from hrjax.train.state import build_model
 

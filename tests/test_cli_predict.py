@@ -6,41 +6,21 @@ import json
 import shutil
 
 import cv2
-import jax
 import numpy as np
 import pytest
 
 from hrjax.cli import main
-from hrjax.config import load_config
 from hrjax.data import make_frame_reader, read_depth
-from hrjax.data.synthetic import write_dataset
 from hrjax.eval import depth_metrics, mean_depth_metrics
-from hrjax.eval.odometry import chain_relative_poses
+from hrjax.eval.odometry import chain_relative_poses, trajectory_metrics
 from hrjax.eval.trajectory_io import load_trajectory
-from hrjax.eval.odometry import trajectory_metrics
 from hrjax.inference import load_predictor
-from hrjax.train.checkpoint import Checkpointer, write_config
-from hrjax.train.state import create_train_state
-
-
-OVERRIDES = ["model.width=0.0625", "data.height=32", "data.width=64"]
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
-    """A work directory with config.json and a checkpoint of perturbed (non-initial) weights."""
-    config = load_config("cpu_tiny", OVERRIDES)
-    _, state = create_train_state(config)
-    rng = np.random.default_rng(3)
-    state = state.replace(
-        params=jax.tree.map(lambda x: x + 0.05 * rng.standard_normal(np.shape(x)).astype(x.dtype), state.params),
-        step=state.step + 2,
-    )
-    path = tmp_path_factory.mktemp("predict_workdir")
-    write_config(path, config)
-    with Checkpointer(path, keep=1) as checkpointer:
-        checkpointer.save(state, data_position=2, config=config)
-    return path
+def workdir(trained_run):
+    """The shared trained run (tests/conftest.py): config.json and its checkpoint of step 2."""
+    return trained_run
 
 
 @pytest.fixture(scope="module")
@@ -49,10 +29,8 @@ def predictor(workdir):
 
 
 @pytest.fixture(scope="module")
-def synthetic(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synthetic_eval")
-    write_dataset(root, 1, 7, 32, 64, seed=5)
-    return root
+def synthetic(synthetic_world):
+    return synthetic_world
 
 
 def one_line_error(capsys, rc):
@@ -61,7 +39,7 @@ def one_line_error(capsys, rc):
     return err
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_predict_real_kitti_grey_frames(kitti_samples, workdir, predictor, tmp_path, capsys):
     sequence = kitti_samples / "kitti_odometry" / "sequences" / "06"
     out = tmp_path / "out"
@@ -95,7 +73,7 @@ def test_predict_real_kitti_grey_frames(kitti_samples, workdir, predictor, tmp_p
     assert summary["num_frames"] == 5 and summary["step"] == 2
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_predict_full_size_finds_calib_and_reads_video(kitti_samples, workdir, predictor, tmp_path):
     # five real frames copied into a temporary KITTI-like folder: calib.txt is found one level up
     seq = tmp_path / "seq"
@@ -123,7 +101,7 @@ def test_predict_full_size_finds_calib_and_reads_video(kitti_samples, workdir, p
     assert len(load_trajectory(tmp_path / "video" / "trajectory.txt")) == 3
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_predict_errors_are_one_line(workdir, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     (tmp_path / "calib.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
@@ -147,18 +125,19 @@ def test_predict_errors_are_one_line(workdir, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_evaluate_depth_checkpoint_on_synthetic_exact_depth(workdir, predictor, synthetic, tmp_path, capsys):
     out = tmp_path / "d.json"
     assert main(["evaluate-depth", "--checkpoint", str(workdir), "--data", "synthetic", "--root", str(synthetic),
                  "--sequence", "00", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     reader = make_frame_reader("synthetic", synthetic, 32, 64, sequence="00")
-    depths = predictor.predict_depth(np.stack([reader[i] for i in range(7)]))
-    expected = mean_depth_metrics([depth_metrics(read_depth(synthetic, "00", i), depths[i]) for i in range(7)])
+    frames = len(reader)
+    depths = predictor.predict_depth(np.stack([reader[i] for i in range(frames)]))
+    expected = mean_depth_metrics([depth_metrics(read_depth(synthetic, "00", i), depths[i]) for i in range(frames)])
     for key in ("abs_rel", "rmse", "a1"):
         assert report[key] == pytest.approx(expected[key], rel=1e-4), key
-    assert report["num_images"] == 7 and report["checkpoint"] == str(workdir)
+    assert report["num_images"] == frames and report["checkpoint"] == str(workdir)
     capsys.readouterr()
     err = one_line_error(capsys, main(["evaluate-depth", "--checkpoint", str(workdir), "--data", "kitti_raw",
                                        "--root", str(synthetic)]))
@@ -167,14 +146,14 @@ def test_evaluate_depth_checkpoint_on_synthetic_exact_depth(workdir, predictor, 
     assert "--checkpoint" in err
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_evaluate_pose_checkpoint_short_drive(workdir, predictor, synthetic, kitti_samples, tmp_path, capsys):
     out = tmp_path / "p.json"
     assert main(["evaluate-pose", "--checkpoint", str(workdir), "--data", "synthetic", "--root", str(synthetic),
                  "--sequence", "00", "--json", str(out), "--save-trajectory", str(tmp_path / "t.txt")]) == 0
     report = json.loads(out.read_text())
     reader = make_frame_reader("synthetic", synthetic, 32, 64, sequence="00")
-    images = np.stack([reader[i] for i in range(7)])
+    images = np.stack([reader[i] for i in range(len(reader))])
     pred = chain_relative_poses(predictor.predict_poses(images[1:], images[:-1], reader.K[1:]).astype(np.float64))
     expected = trajectory_metrics(reader.poses, pred, "7dof")
     for key in ("ate", "rpe_trans", "rpe_rot", "snippet_ate"):

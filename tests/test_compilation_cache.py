@@ -67,7 +67,7 @@ def _run(tmp_path, **env):
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_a_second_process_loads_the_programs_and_calls_its_own_callbacks(tmp_path):
     first = _run(tmp_path)
     assert first["folder"].startswith(str(tmp_path / "cache"))
@@ -82,6 +82,7 @@ def test_a_second_process_loads_the_programs_and_calls_its_own_callbacks(tmp_pat
     np.testing.assert_allclose(np.asarray(second["unnamed"]), image * 2.0 + 1.0, rtol=1e-6)
 
 
+@pytest.mark.integration  # a subprocess
 def test_the_switch_turns_it_off(tmp_path):
     off = _run(tmp_path, HRJAX_COMPILATION_CACHE="0")
     assert off["folder"] == "None" and not (tmp_path / "cache" / "compiled").exists()

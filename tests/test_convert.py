@@ -341,7 +341,7 @@ def _torch_input(torch, images):
     return torch.from_numpy(((images - IMAGE_MEAN) / IMAGE_STD).transpose(0, 3, 1, 2).copy())
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_parity_with_torch_eval_and_train(torch_reference):
     torch, model, pth, npz = torch_reference
     encoder = _pretrained_encoder(3, npz)
@@ -372,7 +372,7 @@ def test_parity_with_torch_eval_and_train(torch_reference):
     assert not np.allclose(encoder.bn1.mean[...], old_mean)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_parity_with_torch_for_the_pair_encoder(torch_reference):
     torch, _, pth, npz = torch_reference
     encoder = _pretrained_encoder(6, npz)

@@ -7,32 +7,35 @@ The claim that a trained model beats the untrained one and the baselines is meas
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import numpy as np
 import pytest
+from conftest import TRAINED_RUN_STEPS, TRAINED_RUN_TEST_FRAMES
 
 from hrjax.cli import main
 from hrjax.data import read_depth, read_poses
 from hrjax.eval import depth_metrics, mean_depth_metrics
+from hrjax.eval.heldout import DEPTH_KEYS, synthetic_test_root
 
-
-TOY = ["model.width=0.0625", "data.height=32", "data.width=64", "data.synthetic_sequences=1", "loss.num_scales=1",
-       "data.synthetic_frames=6", "train.log_every=1", "train.batch_size=2"]
-DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 POSE_KEYS = ("ate", "rpe_trans", "rpe_rot", "snippet_ate")
 
 
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("demo")
-    rc = main(["demo", "--workdir", str(workdir), "--steps", "2", "--minutes", "30", "--test-frames", "8",
-               "--eval-every", "1", "--no-progress", "--set", *TOY])
+def demo_run(tmp_path_factory, trained_run, synthetic_world):
+    """``hrjax demo`` on a copy of the shared trained run: it resumes at its last step, trains
+    nothing more and writes the report."""
+    workdir = tmp_path_factory.mktemp("demo") / "run"
+    shutil.copytree(trained_run, workdir)
+    rc = main(["demo", "--config", "cpu_test", "--workdir", str(workdir), "--steps", str(TRAINED_RUN_STEPS),
+               "--minutes", "30", "--test-frames", str(TRAINED_RUN_TEST_FRAMES), "--eval-every", "1",
+               "--no-progress", "--set", f"data.root={synthetic_world}"])
     assert rc == 0
     return workdir, json.loads((workdir / "report.json").read_text())
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_demo_writes_the_report(demo_run):
     workdir, report = demo_run
     for name in ("report.md", "report.json", "depth.png", "trajectory.png", "loss.png", "eval.png"):
@@ -44,7 +47,7 @@ def test_demo_writes_the_report(demo_run):
     for model in ("untrained", "trained", "baseline"):
         assert all(np.isfinite(report["depth"][model][k]) for k in DEPTH_KEYS), model
         assert all(np.isfinite(report["pose"][model][k]) for k in POSE_KEYS), model
-        assert report["depth"][model]["num_images"] == 8
+        assert report["depth"][model]["num_images"] == TRAINED_RUN_TEST_FRAMES
     assert report["run"]["steps"] == 2 and (workdir / "checkpoints" / "2").is_dir()
     # two steps of Adam changed the model: its numbers are not the untrained ones
     assert report["depth"]["trained"]["abs_rel"] != report["depth"]["untrained"]["abs_rel"]
@@ -61,11 +64,11 @@ def test_demo_writes_the_report(demo_run):
         1 - report["depth"]["trained"]["abs_rel"] / report["depth"]["untrained"]["abs_rel"])
 
 
-@pytest.mark.slow
-def test_demo_baselines_against_the_exact_ground_truth(demo_run):
+@pytest.mark.integration
+def test_demo_baselines_against_the_exact_ground_truth(demo_run, synthetic_world):
     workdir, report = demo_run
-    test_root = workdir / "synthetic_test"
-    gts = [read_depth(test_root, "00", i) for i in range(8)]
+    test_root = synthetic_test_root(synthetic_world)
+    gts = [read_depth(test_root, "00", i) for i in range(TRAINED_RUN_TEST_FRAMES)]
     # a constant prediction, median-scaled, is the median of the valid ground truth
     expected = mean_depth_metrics([depth_metrics(gt, np.full_like(gt, 7.0)) for gt in gts])
     for key in DEPTH_KEYS:
@@ -77,7 +80,7 @@ def test_demo_baselines_against_the_exact_ground_truth(demo_run):
     step = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
     assert report["pose"]["baseline"]["rpe_trans"] == pytest.approx(step.mean(), rel=1e-9)
     # the test drive is another world than the training drive
-    train_image = cv2.imread(str(workdir / "synthetic/sequences/00/image_2/000000.png"))
+    train_image = cv2.imread(str(synthetic_world / "sequences/00/image_2/000000.png"))
     test_image = cv2.imread(str(test_root / "sequences/00/image_2/000000.png"))
     assert np.abs(train_image.astype(int) - test_image.astype(int)).mean() > 5
 
@@ -90,26 +93,5 @@ def test_demo_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "synthetic" in err
     (tmp_path / "file").write_text("x")
-    assert main(["demo", "--workdir", str(tmp_path / "file"), "--set", *TOY]) == 2
+    assert main(["demo", "--workdir", str(tmp_path / "file"), "--config", "cpu_test"]) == 2
     assert "not a folder" in capsys.readouterr().err
-
-
-def test_a_time_budget_shows_as_time_not_as_a_days_long_step_eta(capsys):
-    import time
-
-    from hrjax.train.loop import _ProgressBar
-
-    started = time.perf_counter() - 30.0  # 30 s of the budget went to compiling
-    with _ProgressBar(0, 1_000_000, 600.0, started) as bar:
-        for step in range(1, 4):
-            bar.step(step)
-        time.sleep(2.0)  # an evaluation: outside the budget
-        bar.pause(2.0)
-        bar.step(4)
-        bar.set_postfix({"loss": "0.5"})
-    err = capsys.readouterr().err
-    last = err.strip().split("\r")[-1]
-    assert "/600 s" in last and "step=4" in last and "loss=0.5" in last, last
-    assert "1000000" not in err
-    seconds = float(last.split("|")[2].split("/")[0])
-    assert 30.0 <= seconds < 31.9  # the compile time counts, the evaluation does not

@@ -1,8 +1,8 @@
 """The FFI host callback (hrjax.kernels.host_callback) and the kernels' portability.
 
 ``host_callback`` replaces jax.pure_callback on CPU, where pure_callback deadlocks a program on
-several CPU devices (it copies its operands to device 0 first); tests/test_train_devices.py runs
-the real training command on 2 and 4 devices.
+several CPU devices (it copies its operands to device 0 first); tests/test_training_processes.py
+runs the real training command on 2 devices and on 2 hosts of 2 devices.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def test_the_host_function_gets_read_only_numpy_and_its_errors_reach_the_caller(
         jax.jit(lambda x: hc.host_callback(wrong_shape, jax.ShapeDtypeStruct(x.shape, x.dtype), x))(jnp.ones(3)).block_until_ready()
 
 
-@pytest.mark.slow  # a subprocess with 2 fake CPU devices
+@pytest.mark.integration  # a subprocess with 2 fake CPU devices
 def test_under_shard_map_on_two_cpu_devices_it_does_not_deadlock(tmp_path):
     script = textwrap.dedent("""
         import jax, jax.numpy as jnp, numpy as np
@@ -106,6 +106,7 @@ def test_under_shard_map_on_two_cpu_devices_it_does_not_deadlock(tmp_path):
     assert proc.stdout.split() == [str(2.0 * 256 * 256 * 512)] * 2
 
 
+@pytest.mark.integration  # a subprocess
 def test_import_and_warps_work_where_the_kernels_cannot_load(tmp_path):
     """No fcntl, no os.getuid (Windows): hrjax.geometry imports, the warps run on pure JAX, and
     one warning says why the kernels are off."""
@@ -143,6 +144,7 @@ def test_the_cache_key_names_the_machine(monkeypatch, tmp_path):
     assert loader._library_path(cxx) != here
 
 
+@pytest.mark.integration  # a subprocess
 def test_build_ahead_of_time_from_the_command_line(tmp_path):
     env = dict(os.environ, HRJAX_CACHE_DIR=str(tmp_path))
     if loader.compiler() is None:
@@ -155,3 +157,24 @@ def test_build_ahead_of_time_from_the_command_line(tmp_path):
     again = subprocess.run([sys.executable, "-m", "hrjax.kernels", "path"], env=env, capture_output=True,
                            text=True, timeout=120)
     assert again.stdout.strip() == built
+
+
+def test_telea_on_several_cpu_devices_without_the_kernels_is_a_clear_error(monkeypatch):
+    """Without the FFI host callback the Telea filler would fall back to jax.pure_callback and
+    deadlock on several CPU devices: train refuses up front and names the way out."""
+    import types
+
+    from hrjax.config import load_config
+    from hrjax.errors import HrjaxError
+    from hrjax.kernels import host_callback
+    from hrjax.train.loop import check_host_callbacks
+
+    cpu = types.SimpleNamespace(platform="cpu")
+    two, one = (types.SimpleNamespace(devices=types.SimpleNamespace(flat=[cpu] * n)) for n in (2, 1))
+    monkeypatch.setattr(host_callback, "ffi_available", lambda: False)
+    with pytest.raises(HrjaxError, match="augment.filler=diffuse"):
+        check_host_callbacks(load_config("cpu_tiny"), two)
+    check_host_callbacks(load_config("cpu_tiny"), one)
+    check_host_callbacks(load_config("cpu_tiny", ["augment.filler=diffuse"]), two)
+    monkeypatch.setattr(host_callback, "ffi_available", lambda: True)
+    check_host_callbacks(load_config("cpu_tiny"), two)

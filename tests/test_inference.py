@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
-import jax
 import numpy as np
 import pytest
+from conftest import TRAINED_RUN_STEPS, trained_run_config
+from flax import nnx
 
-from hrjax.config import load_config
 from hrjax.errors import HrjaxError
 from hrjax.eval.odometry import align_prediction, chain_relative_poses, identity_trajectory, trajectory_metrics
 from hrjax.inference import (
@@ -19,35 +20,17 @@ from hrjax.inference import (
     read_run_config,
 )
 from hrjax.refinement import refine_poses
-from hrjax.train.checkpoint import Checkpointer, flatten_state, write_config
-from hrjax.train.state import create_train_state, merge_model
-
-
-# Tiny networks at the smallest legal size: the numbers do not matter, the plumbing does.
-OVERRIDES = ["model.width=0.0625", "data.height=32", "data.width=64", "model.num_pose_nets=2"]
-
-
-def perturbed_state(config, seed=1):
-    """A train state whose parameters and BatchNorm statistics differ from the initial ones."""
-    graphdef, state = create_train_state(config)
-    rng = np.random.default_rng(seed)
-    params = jax.tree.map(lambda x: x + 0.05 * rng.standard_normal(np.shape(x)).astype(x.dtype), state.params)
-    stats = jax.tree.map(lambda x: np.abs(x + 0.1 * rng.standard_normal(np.shape(x))).astype(x.dtype) + 0.5,
-                         state.batch_stats)
-    state = state.replace(params=params, batch_stats=stats, step=state.step + 7)
-    return graphdef, state
+from hrjax.train.checkpoint import flatten_state, load_model, write_config
+from hrjax.train.state import create_train_state
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
-    """A work directory as hrjax train leaves it: config.json and one checkpoint (step 7)."""
-    config = load_config("cpu_tiny", OVERRIDES)
-    graphdef, state = perturbed_state(config)
-    path = tmp_path_factory.mktemp("inference_workdir")
-    write_config(path, config)
-    with Checkpointer(path, keep=2) as checkpointer:
-        checkpointer.save(state, data_position=7, config=config)
-    return path, config, graphdef, state
+def workdir(trained_run, synthetic_world):
+    """The shared trained run (tests/conftest.py), the config it was trained with and its final
+    parameters and BatchNorm statistics as training left them ({"params/...": array})."""
+    with np.load(trained_run.parent / "final_state.npz") as saved:
+        final_state = dict(saved)
+    return trained_run, trained_run_config(f"data.root={synthetic_world}"), final_state
 
 
 @pytest.fixture(scope="module")
@@ -56,28 +39,35 @@ def predictor(workdir):
     return load_predictor(path, batch_size=4)
 
 
-@pytest.mark.slow
+@pytest.fixture(scope="module")
+def trained_model(workdir):
+    """The trained HRModel in eval mode, restored by the checkpoint module (not by inference)."""
+    model, _, _ = load_model(workdir[0])
+    return model
+
+
+@pytest.mark.integration
 def test_restores_params_and_statistics_bit_identically(workdir, predictor):
-    path, config, graphdef, state = workdir
-    assert predictor.step == 7 and predictor.workdir == path.absolute()
+    path, config, final_state = workdir
+    assert predictor.step == TRAINED_RUN_STEPS and predictor.workdir == path.absolute()
     assert read_run_config(path) == config
-    from flax import nnx
-
     _, params, stats = nnx.split(predictor.model, nnx.Param, nnx.BatchStat)
-    for saved, restored in ((state.params, params), (state.batch_stats, stats)):
-        a, b = flatten_state(saved), flatten_state(restored)
-        assert a.keys() == b.keys()
-        assert all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
+    for prefix, restored in (("params/", params), ("batch_stats/", stats)):
+        saved = {k[len(prefix):]: v for k, v in final_state.items() if k.startswith(prefix)}
+        restored = flatten_state(restored)
+        assert saved and saved.keys() == restored.keys()
+        assert all(np.array_equal(saved[k], np.asarray(restored[k])) for k in saved)
+    # training moved them: the restore is not of the initial state
+    _, initial = create_train_state(config)
+    initial = flatten_state(initial.params)
+    assert any(not np.array_equal(np.asarray(initial[k]), final_state[f"params/{k}"]) for k in initial)
 
 
-@pytest.mark.slow
-def test_depth_is_the_finest_inverse_disparity_in_eval_mode(workdir, predictor):
-    _, config, graphdef, state = workdir
+@pytest.mark.integration
+def test_depth_is_the_finest_inverse_disparity_in_eval_mode(predictor, trained_model):
     images = np.random.default_rng(0).uniform(0, 1, (5, 32, 64, 3)).astype(np.float32)  # 5: a padded batch
     depth = predictor.predict_depth(images)
-    model = merge_model(graphdef, state)
-    model.eval()
-    expected = 1.0 / np.asarray(model.depth_net(images)[0])
+    expected = 1.0 / np.asarray(trained_model.depth_net(images)[0])
     assert depth.shape == (5, 32, 64)
     np.testing.assert_allclose(depth, expected, rtol=2e-5)
     # eval mode: one image's depth does not depend on the rest of its batch
@@ -85,18 +75,16 @@ def test_depth_is_the_finest_inverse_disparity_in_eval_mode(workdir, predictor):
     assert np.all((depth >= 1 / 10.01 - 1e-6) & (depth <= 100.0 + 1e-3))
 
 
-@pytest.mark.slow
-def test_poses_are_the_whole_chain_with_the_target_depth(workdir, predictor):
-    _, config, graphdef, state = workdir
+@pytest.mark.integration
+def test_poses_are_the_whole_chain_with_the_target_depth(workdir, predictor, trained_model):
+    _, config, _ = workdir
     rng = np.random.default_rng(1)
     target = rng.uniform(0, 1, (3, 32, 64, 3)).astype(np.float32)
     reference = rng.uniform(0, 1, (3, 32, 64, 3)).astype(np.float32)
     K = np.tile(np.array([[40.0, 0, 31.5], [0, 40.0, 15.5], [0, 0, 1]], np.float32), (3, 1, 1))
     T = predictor.predict_poses(target, reference, K)
-    model = merge_model(graphdef, state)
-    model.eval()
-    depth = 1.0 / model.depth_net(target)[0]
-    chain = refine_poses(list(model.pose_nets), target, reference, depth, K, order=config.loss.compose_order)
+    depth = 1.0 / trained_model.depth_net(target)[0]
+    chain = refine_poses(list(trained_model.pose_nets), target, reference, depth, K, order=config.loss.compose_order)
     assert T.shape == (3, 4, 4)
     np.testing.assert_allclose(T, np.asarray(chain[-1]), atol=1e-5)
     # the refined pose is not the coarse one (the second PoseNet contributes)
@@ -111,7 +99,7 @@ def test_poses_are_the_whole_chain_with_the_target_depth(workdir, predictor):
         predictor.predict_poses(target, reference, K, level=0)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_wrong_inputs_are_one_line_errors(workdir, predictor, tmp_path):
     path, config, *_ = workdir
     with pytest.raises(HrjaxError, match=r"expected \(B, 32, 64, 3\)"):
@@ -123,7 +111,7 @@ def test_wrong_inputs_are_one_line_errors(workdir, predictor, tmp_path):
     # a checkpoint from another config: the saved arrays do not fit the model config.json names
     other = tmp_path / "other"
     shutil.copytree(path / "checkpoints", other / "checkpoints")
-    wider = load_config("cpu_tiny", OVERRIDES + ["model.width=0.125"])
+    wider = config.replace(model=dataclasses.replace(config.model, width=0.125))
     write_config(other, wider)
     with pytest.raises(HrjaxError, match=r"does not match the config \(model.width is 0.0625 in the checkpoint"):
         load_predictor(other)

@@ -20,7 +20,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow  # about two minutes: a real training run with XLA's optimisations on
+@pytest.mark.integration  # a real training run with XLA's optimisations on
 def test_held_out_depth_error_falls_well_below_a_constant_depth(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_DISABLE_MOST_OPTIMIZATIONS")}
     env["JAX_PLATFORMS"] = "cpu"

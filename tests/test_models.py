@@ -180,7 +180,7 @@ def test_hr_model_defaults_and_invalid_count():
         HRModel(2.0, TINY, rngs=nnx.Rngs(0))
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_grad_through_split_and_merge():
     model = HRModel(2, TINY, rngs=nnx.Rngs(0))
     model.train()
@@ -346,7 +346,7 @@ def test_encoder_param_count_is_torchvision_resnet18():
     assert count_params(encoder, nnx.BatchStat) == 2 * bn_channels
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_full_size_networks_compile_with_expected_param_counts():
     model = HRModel(1, rngs=nnx.Rngs(0))
     depth_net, pose_net = model.depth_net, model.pose_nets[0]

@@ -43,26 +43,31 @@ def tiny(tmp_path_factory):
     return run_worker(tmp_path_factory.mktemp("multidevice"), "tiny")
 
 
+@pytest.mark.integration  # a subprocess
 def test_training_moved_the_parameters(tiny):
     # Otherwise equal parameters would prove nothing.
     assert np.abs(tiny["sm1_sgd_params"] - tiny["sm1_adam_params"]).max() > 1e-3
     assert tiny["sm1_sgd_loss"][0] != tiny["sm1_sgd_loss"][1]
 
 
+@pytest.mark.integration  # a subprocess
 @pytest.mark.parametrize("devices", [2, 4])
 def test_shard_map_reproduces_one_device(tiny, devices):
     assert_same_run(tiny, f"sm{devices}_sgd", "sm1_sgd")
 
 
+@pytest.mark.integration  # a subprocess
 def test_adam_on_four_devices_reproduces_one_device(tiny):
     assert_same_run(tiny, "sm4_adam", "sm1_adam")
 
 
+@pytest.mark.integration  # a subprocess
 def test_pmap_runs_the_same_body(tiny):
     assert float(tiny["pmap4_sgd_device_spread"]) == 0.0
     assert_same_run(tiny, "pmap4_sgd", "sm1_sgd")
 
 
+@pytest.mark.integration  # a subprocess
 def test_unsynchronised_batchnorm_differs(tiny):
     """The control: per-device statistics on 4 devices are not the one-device statistics, so the
     equalities above do test the synchronised BatchNorm."""
@@ -72,6 +77,7 @@ def test_unsynchronised_batchnorm_differs(tiny):
                                        rtol=RTOL, atol=ATOL)
 
 
+@pytest.mark.integration  # a subprocess
 def test_one_compilation(tiny):
     assert int(tiny["traces"]) == 1
 
@@ -134,7 +140,7 @@ def test_distributed_initialisation_only_when_asked(monkeypatch):
     assert jax.config.jax_cpu_collectives_implementation == "gloo"  # CPU collectives across processes
 
 
-@pytest.mark.slow  # compiles the full objective twice (about two minutes on 2 busy cores)
+@pytest.mark.integration  # compiles the full objective twice
 def test_objective_two_devices_reproduce_one(tmp_path):
     """The real loss (both directions, 2 levels, 4 scales, masks) and the HRModel's BatchNorms:
     its batch means split evenly over shards, so 2 devices give the 1-device update. In float64

@@ -3,6 +3,7 @@ synthetic world (evidence (2) of the model-and-training issue); total_loss with 
 
 from __future__ import annotations
 
+import dataclasses
 
 import chex
 import jax
@@ -374,7 +375,7 @@ def oracle_world():
     return batch, f32("target_depth"), f32("reference_depth"), f32("T_ref_from_tgt")
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_oracle_networks_make_the_photometric_term_near_zero(oracle_world):
     batch, tgt_depth, ref_depth, T_true = oracle_world
 
@@ -409,6 +410,9 @@ def test_oracle_networks_make_the_photometric_term_near_zero(oracle_world):
 # total_loss with a small NNX stand-in for the HRModel (BatchNorm, nnx.List, w_t / w_q Params)
 
 B, H, W = 2, 32, 64
+# The augmentation's plumbing does not depend on the photometric terms' scales: one compiles
+# in a fraction of the time of four.
+ONE_SCALE = LossConfig(num_scales=1)
 
 
 class StandInPoseNet(nnx.Module):
@@ -491,7 +495,7 @@ def test_total_loss_gates_the_augmentation_by_step(small_batch):
     model = StandInModel(nnx.Rngs(1))
     model.train()
     graphdef, state = nnx.split(model)
-    config = Config(augment=AugmentConfig(start_step=5, probability=1.0, filler="telea"))
+    config = Config(augment=AugmentConfig(start_step=5, probability=1.0, filler="telea"), loss=ONE_SCALE)
     fn = jax.jit(chex.assert_max_traces(run_total_loss, n=1), static_argnums=(0, 3))
     key = jax.random.key(3)
     off = fn(graphdef, state, small_batch, config, key, jnp.asarray(4))
@@ -510,7 +514,7 @@ def test_total_loss_gates_the_augmentation_by_step(small_batch):
     assert any(jax.tree.leaves(changed["pose_nets"]))
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_total_loss_gradients_reach_the_pose_nets_through_the_gate(small_batch):
     model = StandInModel(nnx.Rngs(2))
     model.train()
@@ -571,7 +575,8 @@ def test_augmented_pairs_can_leave_the_posenet_statistics_alone(small_batch):
                           ("running", AugmentConfig(filler="diffuse", posenet_batchnorm="running")),
                           ("batch", AugmentConfig(filler="diffuse", posenet_batchnorm="batch")),
                           ("no_update", AugmentConfig(filler="diffuse", posenet_batchnorm="batch_no_update"))):
-        _, terms[name], _, stats[name] = fn(graphdef, state, small_batch, Config(augment=augment), key, 0)
+        _, terms[name], _, stats[name] = fn(graphdef, state, small_batch, Config(augment=augment, loss=ONE_SCALE),
+                                            key, 0)
     for name in ("running", "no_update"):
         same = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), stats["off"]["pose_nets"], stats[name]["pose_nets"])
         assert all(jax.tree.leaves(same)), name
@@ -594,8 +599,8 @@ def test_fixed_augmentation_weights_get_no_gradient(small_batch):
         return jax.jit(jax.grad(loss))(params)
 
     augment = AugmentConfig(filler="diffuse")
-    learnt = grads(Config(augment=augment))
-    fixed = grads(Config(augment=augment, loss=LossConfig(learn_augment_weights=False)))
+    learnt = grads(Config(augment=augment, loss=ONE_SCALE))
+    fixed = grads(Config(augment=augment, loss=dataclasses.replace(ONE_SCALE, learn_augment_weights=False)))
     assert float(learnt["w_t"][...]) != 0.0 and float(learnt["w_q"][...]) != 0.0
     assert float(fixed["w_t"][...]) == 0.0 and float(fixed["w_q"][...]) == 0.0
     # The PoseNets still learn from L_aug, with the weights at their initial values.

@@ -286,7 +286,7 @@ def test_exact_residual_consistent_order_recovers_the_truth(world):
         assert bool(jnp.all(err_paper > 1.2 * err_cons)), (err_paper, err_cons)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_residual_estimated_from_images_favours_the_consistent_order(world):
     """From the images alone: a photometric search on (target, X^w_1) finds a residual close to
     inv(T_1) T_true (consistent reading), far from T_true inv(T_1) (the residual the paper's

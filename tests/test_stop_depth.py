@@ -65,7 +65,7 @@ def gradients():
     }
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_coarse_levels_give_the_depth_net_exactly_zero_gradient(gradients):
     values, _, coarse = gradients[True]
     assert float(values[1]) > 0.0  # the coarse terms exist and are not trivially zero
@@ -76,14 +76,14 @@ def test_coarse_levels_give_the_depth_net_exactly_zero_gradient(gradients):
     assert float(sum(np.abs(g).sum() for g in jax.tree.leaves(coarse["pose_nets"][0]))) > 0.0
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_without_stop_depth_the_coarse_levels_reach_every_depth_parameter(gradients):
     _, _, coarse = gradients[False]
     leaves = jax.tree.leaves(coarse["depth_net"])
     assert all(bool(np.any(leaf != 0)) for leaf in leaves)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_pose_gradients_and_values_do_not_depend_on_stop_depth(gradients):
     values_stop, total_stop, _ = gradients[True]
     values_free, total_free, _ = gradients[False]

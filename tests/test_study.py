@@ -20,11 +20,6 @@ import ablation_levels  # noqa: E402
 import stability  # noqa: E402
 import study  # noqa: E402
 
-TINY = ["model.width=0.0625", "data.height=32", "data.width=64", "data.synthetic_sequences=1",
-        "data.synthetic_frames=6", "data.eval_frames=6", "train.batch_size=2", "loss.num_scales=1",
-        "train.log_every=1"]
-
-
 @pytest.mark.parametrize("module, base", [(ablation, "cpu_ablation"),
                                           (stability, "cpu_tiny")])
 def test_every_row_builds_a_valid_config(module, base, tmp_path):
@@ -45,11 +40,10 @@ def test_ablation_rows_are_the_issue_s_table():
     assert cfg["paper_order"].loss.compose_order == "paper"
 
 
-@pytest.mark.slow  # two tiny training runs
+@pytest.mark.integration  # two tiny training runs
 def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
     out = tmp_path / "study"
-    args = ["--rows", "stop_depth", "--seeds", "0", "--steps", "2", "--eval-every", "1", "--out", str(out),
-            "--set", *TINY]
+    args = ["--rows", "stop_depth", "--seeds", "0", "--steps", "2", "--eval-every", "1", "--out", str(out)]
     assert ablation_main(args) == 0
     results = json.loads((out / "results.json").read_text())
     assert len(results) == 1
@@ -75,7 +69,7 @@ def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
 
 
 def ablation_main(args) -> int:
-    return study.main(args, ablation.ROWS, description="test", base_config="cpu_tiny", base_overrides=[],
+    return study.main(args, ablation.ROWS, description="test", base_config="cpu_test", base_overrides=[],
                       default_steps=2, default_seeds=(0,), default_out="unused", compare=ablation.COMPARE)
 
 

@@ -232,16 +232,15 @@ def test_step_key_is_a_function_of_rng_and_step():
     assert not np.array_equal(state.rng, state_b.rng)
 
 
-@pytest.mark.slow  # traces the full objective (about 20 s)
-@pytest.mark.parametrize("start_step", [0, 5])  # 5: the gated lax.cond path (official_code)
-def test_objective_traces_under_the_step(start_step):
+@pytest.mark.integration  # traces the full objective
+def test_the_gated_objective_traces_under_the_step():
+    """The augmentation gated by a traced step (lax.cond, as official_code starts it halfway);
+    the ungated step is what the shared trained run (tests/conftest.py) trains."""
     from hrjax.config import load_config
     from hrjax.train.distributed import make_data_mesh
     from hrjax.train.state import abstract_train_state
 
-    config = load_config("cpu_tiny", ["model.width=0.0625", "data.height=32", "data.width=64",
-                                      "model.num_pose_nets=1", "loss.num_scales=1",
-                                      f"augment.start_step={start_step}"])
+    config = load_config("cpu_test", ["augment.start_step=5"])
     graphdef, state = abstract_train_state(config)
     step = make_global_step(make_train_step(config, graphdef), make_data_mesh(1))
     image = jax.ShapeDtypeStruct((2, 32, 64, 3), jnp.float32)

@@ -107,6 +107,7 @@ def test_release_host_heap_returns_freed_memory():
     assert len(keep) == 4096
 
 
+@pytest.mark.integration  # a subprocess
 def test_map_large_allocations_maps_large_blocks():
     """With the threshold set, 2 MiB blocks are mapped on their own (so a free unmaps them);
     without it, once a 4 MiB block has been freed, glibc's dynamic threshold puts them in the
