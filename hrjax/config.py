@@ -24,7 +24,9 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 class ModelConfig:
     width: float = 1.0  # channel multiplier; 1.0 is ResNet18 / Monodepth2
     num_pose_nets: int = 2  # M
-    w_t_init: float = 0.0  # learnable weights of the supervised pose loss
+    # Initial homoscedastic weights of L_aug, translation and rotation (official PoseNetPWC2:
+    # w_t = 0, w_r = -2.5).
+    w_t_init: float = 0.0
     w_q_init: float = -3.0
     sync_batchnorm: bool = True  # BatchNorm statistics over the whole global batch
     # .npz from tools/convert_resnet18.py; "" = random init, "none" = random init on purpose
@@ -51,6 +53,14 @@ class LossConfig:
     auto_mask: bool = True
     weight_mask: bool = True  # M^weight = 1 - D^diff
     learn_augment_weights: bool = True  # w_t, w_q of L_aug learnt (paper); False: fixed at init
+    # Distances of L_aug (hrjax.augment.loss.pose_distances). Translation: "norm" ||t - t_aug||
+    # or "component_mean" (official augmentation_loss: the mean of sqrt(dt_i^2 + 1e-10) over
+    # the three components). Rotation: "quaternion" (||q - q_aug||, unit quaternions with
+    # w >= 0), "euler" (official default --augloss-mode euler: sqrt(|de|^2 + 1e-10) of the
+    # Euler angles R = R_x R_y R_z) or "quat" (official --augloss-mode quat: the same of its
+    # euler2quat of those angles, which reads them as yaw, pitch, roll).
+    augment_translation_distance: str = "norm"
+    augment_rotation_distance: str = "quaternion"
     # How L^R and L^GC are reduced; the defaults are design.md 2.2, the alternatives the official
     # code's (config official_code; docs/design.md section 3).
     auto_mask_error: str = "photometric"  # M^auto compares sigma; "l1": channel-mean |diff| only
@@ -92,7 +102,27 @@ class AugmentConfig:
     translation_units: str = "relative"
     translation_sigma: tuple[float, float, float] = (0.01, 0.005, 0.05)
     translation_clip: tuple[float, float, float] = (0.02, 0.015, 0.1)
-    dilation: int = 3  # kernel size of dilate(H')
+    dilation: int = 3  # kernel size of dilate(H'), odd
+    # H2 = cv2.dilate(H', np.ones((4, 4)), 4) as img_aug2 (the 4 is cv2's dst argument, not the
+    # iterations): a 4x4 window with cv2's anchor, two pixels up/left and one down/right;
+    # replaces ``dilation``.
+    dilation_4x4: bool = False
+    # Official sharp(): disparity edges (Sobel magnitude of 50 disp / max > 3) refilled from
+    # the nearest other pixel before the splat; exact within sharpen_radius columns.
+    sharpen_depth: bool = False
+    sharpen_radius: int = 16
+    # Official collision mask: H' drops the hit pixels next to (not on) a pixel that several
+    # points reached.
+    collision_mask: bool = False
+    # The pixels outside H2: "zero", or "gauss" (official --aug-padding default: clipped
+    # standard normal noise mapped to [0, 1] as its uint8 image).
+    padding: str = "zero"
+    # Official compute_aug_pose / compute_aug_loss_inv: the chain also runs on (X^t_aug, X^t),
+    # its intermediate warps through T_m @ T_aug with D^t, supervised with the inverse of
+    # T_aug: "exact" (the SE(3) inverse) or "negated" (official: the pose of the negated
+    # 6-vector, -t and -Euler angles).
+    inverse_chain: bool = False
+    inverse_label: str = "exact"
     inpaint_radius: int = 3
     filler: str = "telea"  # "telea" (OpenCV, host) or "diffuse" (pure JAX)
     # BatchNorm of the PoseNets on the augmented pairs: "batch" (their own batch statistics, and
@@ -111,6 +141,15 @@ ABSOLUTE_TRANSLATION = (
     "augment.translation_sigma=0.05,0.025,0.25",
     "augment.translation_clip=0.1,0.075,0.5",
 )
+
+
+# The official README's depth-training command where it departs from train.py's defaults
+# (config official_code follows the defaults): --aug-padding zero --augloss-mode quat.
+OFFICIAL_README_AUGMENTATION = ("augment.padding=zero", "loss.augment_rotation_distance=quat")
+
+# train.py's default schedule, --aug-prob 0.5: a coin per batch from the first step (config
+# official_code follows the README's --aug-prob 2.0: every batch from halfway).
+OFFICIAL_DEFAULT_SCHEDULE = ("augment.start_fraction=0", "augment.probability=0.5")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,6 +217,9 @@ class Config:
 COMPOSE_ORDERS = ("consistent", "paper")
 SMOOTHNESS_NORMALIZATIONS = ("max", "min")
 FILLERS = ("telea", "diffuse")
+PADDINGS = ("zero", "gauss")
+TRANSLATION_DISTANCES = ("norm", "component_mean")
+ROTATION_DISTANCES = ("quaternion", "euler", "quat")
 DATASETS = ("kitti_raw", "kitti_odom", "folder", "synthetic")
 
 _CHOICES = {
@@ -189,6 +231,10 @@ _CHOICES = {
     "loss.batch_reduction": ("per_example", "pooled"),
     "loss.depth_upsampling": ("bilinear_disparity", "nearest_depth"),
     "augment.filler": FILLERS,
+    "augment.padding": PADDINGS,
+    "augment.inverse_label": ("exact", "negated"),
+    "loss.augment_translation_distance": TRANSLATION_DISTANCES,
+    "loss.augment_rotation_distance": ROTATION_DISTANCES,
     "augment.translation_units": ("relative", "absolute"),
     "augment.posenet_batchnorm": ("batch", "running", "batch_no_update"),
     "data.dataset": DATASETS,
@@ -229,6 +275,8 @@ def validate(config: Config) -> Config:
         fail("data.eval_frames", "must be at least 6 (the 5-frame snippet ATE)")
     if config.augment.dilation < 1 or config.augment.dilation % 2 == 0:
         fail("augment.dilation", "must be a positive odd kernel size")
+    if config.augment.sharpen_radius < 0:
+        fail("augment.sharpen_radius", "must be non-negative")
     for key in ("rotation_sigma_deg", "rotation_clip_deg", "translation_sigma", "translation_clip"):
         value = getattr(config.augment, key)
         if len(value) != 3 or any(v < 0 for v in value):

@@ -400,7 +400,9 @@ def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step)
         if augment_config.posenet_batchnorm == "running":
             pose_nets.eval()  # the real pairs' statistics; the augmented ones leave them alone
         loss, terms = augment.augmentation_loss(
-            pose_nets, w_t, w_q, image, depth, K, key, augment_config, order=order
+            pose_nets, w_t, w_q, image, depth, K, key, augment_config, order=order,
+            translation_distance=config.loss.augment_translation_distance,
+            rotation_distance=config.loss.augment_rotation_distance,
         )
         return with_batch_dependence((loss, dict(terms)), image), nnx.state(pose_nets)
 

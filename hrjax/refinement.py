@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from hrjax.config import COMPOSE_ORDERS
@@ -48,6 +49,7 @@ def refine_poses(
     K: ArrayLike,
     *,
     order: str = "consistent",
+    warp_pose: ArrayLike | None = None,
 ) -> list[jax.Array]:
     """Runs the chain of M PoseNets on one ordered pair.
 
@@ -58,6 +60,10 @@ def refine_poses(
         views; poses keep their gradients through the whole chain.
       K: (B, 3, 3) intrinsics.
       order: "consistent" (T_(m+1) = T_m @ T^r_m, the default) or "paper" (T^r_m @ T_m).
+      warp_pose: None, or (B, 4, 4) T_x: the virtual views are ``inverse_warp(reference,
+        tgt_depth, T_m @ T_x, K)``, for a target whose depth is not known but that of a frame
+        X_x with T_target_from_x = T_x is (the official inverse augmentation chain: X_x = X^t,
+        the target X^t_aug, T_x = T_aug). No gradient flows into T_x.
 
     Returns:
       M poses T_1..T_M, each (B, 4, 4) T_ref_from_tgt; T_M is the most refined.
@@ -67,10 +73,13 @@ def refine_poses(
     if not pose_nets:
         raise HrjaxError("refine_poses: needs at least one pose network")
     depth = jax.lax.stop_gradient(tgt_depth)
+    if warp_pose is not None:
+        warp_pose = jax.lax.stop_gradient(jnp.asarray(warp_pose))
     T = pose_vec_to_mat(pose_nets[0](target, reference))
     poses = [T]
     for pose_net in pose_nets[1:]:
-        virtual_view = _warp_batch(reference, depth, T, K)
+        T_warp = T if warp_pose is None else compose(T, warp_pose)
+        virtual_view = _warp_batch(reference, depth, T_warp, K)
         T_residual = pose_vec_to_mat(pose_net(target, virtual_view))
         T = compose_residual(T, T_residual, order)
         poses.append(T)

@@ -70,7 +70,8 @@ def test_official_code_differs_where_the_code_does():
     assert official.loss.augment_weight == 1.0 and not official.augment.translation
     assert augment_start_step(official) == official.train.num_steps // 2 > 0
     assert official.loss.smoothness_normalization == "max"
-    assert official.model == paper.model
+    # PoseNetPWC2's initial w_r = -2.5 (hrjax's w_q = -3); otherwise the same networks.
+    assert official.model == dataclasses.replace(paper.model, w_q_init=-2.5)
 
 
 def test_official_code_augmentation_start_follows_the_step_count():

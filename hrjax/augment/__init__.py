@@ -14,8 +14,10 @@ device. docs/performance.md has the measurements.
 """
 
 from hrjax.augment.holes import (
+    collision_free_hits,
     compose_fill,
     diffuse_fill,
+    gauss_padding,
     dilate,
     hole_masks,
     telea_fill,
@@ -28,18 +30,42 @@ from hrjax.augment.loss import (
     augmentation_loss,
     augmentation_poses,
     augmented_views,
+    inverse_label,
+    official_euler_to_quaternion,
+    padding_keys,
     pose_distances,
     safe_norm,
     sample_poses,
     scene_scale,
     supervised_pose_loss,
+    view_options,
 )
-from hrjax.augment.sampling import euler_to_matrix, params_to_pose, sample_pose, sample_pose_params
+from hrjax.augment.sampling import (
+    euler_to_matrix,
+    matrix_to_euler,
+    negated_pose,
+    params_to_pose,
+    sample_pose,
+    sample_pose_params,
+)
+from hrjax.augment.sharpen import disparity_edges, nearest_fill, sharpen_depth, sobel_magnitude
 from hrjax.augment.view import augment_view, augment_view_timed
 from hrjax.config import FILLERS
 
 __all__ = [
     "FILLERS",
+    "collision_free_hits",
+    "disparity_edges",
+    "gauss_padding",
+    "inverse_label",
+    "matrix_to_euler",
+    "nearest_fill",
+    "negated_pose",
+    "official_euler_to_quaternion",
+    "padding_keys",
+    "sharpen_depth",
+    "sobel_magnitude",
+    "view_options",
     "augment_view",
     "augment_view_timed",
     "augmentation_gate",

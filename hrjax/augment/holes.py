@@ -47,9 +47,12 @@ def _window_reduce(x: jax.Array, size: int, op, pad_value) -> jax.Array:
 
 
 def dilate(mask: ArrayLike, size: int) -> jax.Array:
-    """(H, W) 0/1 mask -> max over the ``size`` x ``size`` square around each pixel (odd size).
+    """(H, W) 0/1 mask -> max over the ``size`` x ``size`` square around each pixel.
 
-    Outside the image counts as 0, like ``cv2.dilate`` with its default border.
+    The square of output pixel p spans p - size // 2 .. p + size - 1 - size // 2 on both axes,
+    ``cv2.dilate``'s default anchor: centred for odd sizes; an even size reaches one pixel
+    further up and left than down and right (4: two up/left, one down/right). Outside the
+    image counts as 0, like ``cv2.dilate`` with its default border.
     """
     mask = jnp.asarray(mask)
     if not jnp.issubdtype(mask.dtype, jnp.floating):
@@ -64,6 +67,29 @@ def hole_masks(hit: ArrayLike, dilation: int = 3) -> tuple[jax.Array, jax.Array,
         hit = hit.astype(jnp.float32)
     dilated = dilate(hit, dilation)
     return hit, dilated, dilated - hit
+
+
+def collision_free_hits(hit: ArrayLike, counts: ArrayLike) -> jax.Array:
+    """The official code's H' of the splat: (H, W) hit mask H and landing counts -> H * P.
+
+    img_aug2 (inverse_warp.py): M = the hit pixels that more than one point reached (the
+    C splat's collision flag is 1 for the first point only), M' = dilate(M, 3x3), P = [M' ==
+    M]: the pixels next to a collision that did not collide themselves are dropped (the
+    colliding pixels keep the z-buffer's winner). Returns float 0/1 (H, W).
+    """
+    hit = jnp.asarray(hit)
+    if not jnp.issubdtype(hit.dtype, jnp.floating):
+        hit = hit.astype(jnp.float32)
+    collided = jnp.where(jnp.asarray(counts) >= 2, hit, 0.0)
+    near_collision = dilate(collided, 3)
+    return jnp.where(near_collision == collided, hit, 0.0)
+
+
+def gauss_padding(noise: ArrayLike) -> jax.Array:
+    """Standard normal ``noise`` -> the official ``--aug-padding gauss`` values in [0, 1]:
+    ``(clip(noise, -1, 1) + 1) * 255 / 2`` written into a uint8 image (truncated), / 255."""
+    noise = jnp.asarray(noise)
+    return jnp.floor((jnp.clip(noise, -1.0, 1.0) + 1.0) * 255.0 / 2.0) / 255.0
 
 
 def compose_fill(image: ArrayLike, hit: ArrayLike, fill: ArrayLike, filled: ArrayLike) -> jax.Array:

@@ -31,6 +31,25 @@ def euler_to_matrix(angles: ArrayLike) -> jax.Array:
     return R_x @ R_y @ R_z
 
 
+def matrix_to_euler(matrix: ArrayLike) -> jax.Array:
+    """(..., 3, 3) rotation (or (..., 4, 4) transform) -> (..., 3) (pitch, yaw, roll) in radians
+    with ``R = R_x(pitch) R_y(yaw) R_z(roll)``, the inverse of ``euler_to_matrix`` for |yaw| <
+    90 deg (the official ``mat2euler``, its 'zyx' branch)."""
+    m = jnp.asarray(matrix)[..., :3, :3]
+    pitch = jnp.arctan2(-m[..., 1, 2], m[..., 2, 2])
+    yaw = jnp.arctan2(m[..., 0, 2], jnp.sqrt(m[..., 1, 2] ** 2 + m[..., 2, 2] ** 2))
+    roll = jnp.arctan2(-m[..., 0, 1], m[..., 0, 0])
+    return jnp.stack([pitch, yaw, roll], axis=-1)
+
+
+def negated_pose(T: ArrayLike) -> jax.Array:
+    """(..., 4, 4) -> the pose of the negated 6-vector: translation -t, Euler angles -angles
+    (``matrix_to_euler``); the official code's label ``-T_aug`` of its inverse chain, close to
+    but not the inverse of T (that is ``geometry.invert``)."""
+    T = jnp.asarray(T)
+    return make_transform(euler_to_matrix(-matrix_to_euler(T)), -T[..., :3, 3])
+
+
 def _clipped_normal(key: jax.Array, sigma, clip, dtype) -> jax.Array:
     # Clipping (not rejection) puts a point mass on +-clip, as the official code's np.clip does.
     sigma = jnp.asarray(sigma, dtype)

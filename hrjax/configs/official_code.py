@@ -8,6 +8,14 @@ plain L1 difference, the masked means divide by the pixels that are valid and ke
 auto-mask, pooled over the batch, a term whose mask keeps 10000 elements or fewer is 0, and the
 losses (smoothness included) see the normalised images (x - 0.45) / 0.225 with each channel's
 |difference| clipped to [0, 1].
+
+The augmentation follows img_aug2, augmentation_loss and PoseNetPWC2 at train.py's defaults:
+the depth sharpened before the splat, the collision mask, H2 a 4x4 dilation, Gaussian padding
+(--aug-padding gauss), the inverse chain supervised with the negated pose, per-component
+translation and Euler-angle distances (--augloss-mode euler), w_t = 0 and w_r = -2.5. (The
+README's depth command instead passes --aug-padding zero --augloss-mode quat:
+``hrjax.config.OFFICIAL_README_AUGMENTATION``; its --aug-prob 2.0 is the schedule above,
+train.py's default --aug-prob 0.5 is ``hrjax.config.OFFICIAL_DEFAULT_SCHEDULE``.)
 """
 
 import dataclasses
@@ -32,8 +40,19 @@ def get_config():
             loss_images="normalized",
             batch_reduction="pooled",
             depth_upsampling="nearest_depth",
+            augment_translation_distance="component_mean",
+            augment_rotation_distance="euler",
         ),
         augment=dataclasses.replace(
-            config.augment, translation=False, start_fraction=0.5
+            config.augment,
+            translation=False,
+            start_fraction=0.5,
+            sharpen_depth=True,
+            collision_mask=True,
+            dilation_4x4=True,
+            padding="gauss",
+            inverse_chain=True,
+            inverse_label="negated",
         ),
+        model=dataclasses.replace(config.model, w_t_init=0.0, w_q_init=-2.5),
     )

@@ -25,7 +25,7 @@ from hrjax.geometry.se3 import (
     quaternion_to_matrix,
     skew,
 )
-from hrjax.geometry.splat import forward_warp
+from hrjax.geometry.splat import forward_warp, landing_counts
 from hrjax.geometry.warp import bilinear_sample, inverse_warp
 
 __all__ = [
@@ -37,6 +37,7 @@ __all__ = [
     "forward_warp",
     "invert",
     "inverse_warp",
+    "landing_counts",
     "make_transform",
     "mat_to_pose_vec",
     "matrix_to_axis_angle",

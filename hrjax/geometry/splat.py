@@ -139,3 +139,20 @@ def forward_warp(
     out_image = jnp.where(hit[:, None], colours, 0.0).reshape(H, W, C)
     out_depth = jnp.where(hit, zbuf, 0.0).reshape(H, W)
     return out_image, out_depth, hit.astype(image.dtype).reshape(H, W)
+
+
+def landing_counts(depth: ArrayLike, T_new_from_old: ArrayLike, K: ArrayLike) -> jax.Array:
+    """(H, W) int32: how many pixels of (H, W) ``depth`` land on each pixel of the new camera.
+
+    The landing rule of ``forward_warp`` (nearest pixel; points behind the camera or outside the
+    image dropped), by XLA's projection: a point within float rounding of a half-pixel boundary
+    may be counted at the neighbour of the pixel the CPU z-buffer kernel gives it. A count of 2
+    or more is a collision the z-buffer resolved. No gradient.
+    """
+    depth = jax.lax.stop_gradient(jnp.asarray(depth))
+    T = jax.lax.stop_gradient(jnp.asarray(T_new_from_old, depth.dtype))
+    K = jax.lax.stop_gradient(jnp.asarray(K, depth.dtype))
+    H, W = depth.shape
+    target, _ = _splat_targets(depth, T, K)
+    counts = jnp.zeros((H * W + 1,), jnp.int32).at[target].add(1)
+    return counts[: H * W].reshape(H, W)
