@@ -326,6 +326,32 @@ def test_augmented_view_matches_img_aug2(padding):
         assert 0.3 < out[H2 == 0].mean() < 0.7 and out[H2 == 0].std() > 0.2
 
 
+def test_sharpened_view_matches_sharp_then_img_aug2():
+    """sharp, then the splat and img_aug2's masks: the whole official view path at once. Where
+    several kept pixels are equally near an edge pixel, griddata's k-d tree and hrjax may take
+    different ones (test_sharpening_matches_official_sharp): the transcription takes hrjax's
+    choice there."""
+    with jax.enable_x64(True):
+        image, depth, T, K = _scene()
+        sharp_depth, edges = np_official_sharp(depth)
+        hrjax_sharp = np.asarray(augment.sharpen_depth(depth))
+        ties = sharp_depth != hrjax_sharp
+        assert ties.sum() < 0.2 * edges.sum()
+        sharp_depth[ties] = hrjax_sharp[ties]
+        splat, valid, collision = np_fixed_splat(image, sharp_depth, T, K)
+        H1, H2, H3 = np_official_masks(valid, collision)
+        view = jax.jit(functools.partial(augment.augment_view, filler="diffuse", sharpen=True,
+                                         collision_mask=True, dilation=4))
+        out, _, hit, dilated, fill = (np.asarray(x) for x in view(image, depth, T, K))
+        _, _, unsharpened = (np.asarray(x) for x in forward_warp(image, depth, T, K))
+    assert (unsharpened != valid[..., 0]).sum() > 20  # sharpening moves the splat
+    np.testing.assert_array_equal(hit, H1)
+    np.testing.assert_array_equal(dilated, H2)
+    np.testing.assert_array_equal(fill, H3)
+    np.testing.assert_array_equal(out[H1 > 0], splat[H1 > 0])
+    assert np.all(out[H2 == 0] == 0)
+
+
 def test_four_by_four_dilation_is_cv2s_anchor():
     mask = np.zeros((9, 11), np.float32)
     mask[4, 5] = 1
@@ -545,3 +571,72 @@ def test_defaults_keep_hrjax_behaviour():
         apply_overrides(load_config("cpu_tiny"), ["augment.padding=noise"])
     with pytest.raises(Exception, match="loss.augment_rotation_distance"):
         apply_overrides(load_config("cpu_tiny"), ["loss.augment_rotation_distance=axis"])
+
+
+# ------------------------------------------------------------------------------------------
+# The objective with config official_code (stand-in networks)
+
+
+def test_total_loss_with_the_official_recipe_through_the_gate():
+    """official_code's augmentation (diffuse filler so the test stays on the device) through
+    total_loss's lax.cond gate: the inverse chain's terms, alpha_4 = 1, finite gradients that
+    reach w_t and w_q."""
+    from flax import nnx
+
+    from _augment_fixtures import synthetic_batch
+
+    class PoseNet(nnx.Module):
+        def __init__(self, rngs):
+            self.linear = nnx.Linear(6, 6, rngs=rngs)
+
+        def __call__(self, target, reference):
+            features = jnp.concatenate([jnp.mean(target, (1, 2)), jnp.mean(reference, (1, 2))], -1)
+            return 0.01 * self.linear(features)
+
+    class DepthNet(nnx.Module):
+        def __init__(self, rngs):
+            self.linear = nnx.Linear(3, 1, rngs=rngs)
+
+        def __call__(self, images):
+            disp = 10.0 * jax.nn.sigmoid(self.linear(images)[..., 0]) + 0.01
+            n, h, w = disp.shape
+            return tuple(jax.image.resize(disp, (n, h >> s, w >> s), "linear") for s in range(4))
+
+    class Model(nnx.Module):
+        def __init__(self, rngs, model_config):
+            self.depth_net = DepthNet(rngs)
+            self.pose_nets = nnx.List([PoseNet(rngs), PoseNet(rngs)])
+            self.w_t = nnx.Param(jnp.asarray(model_config.w_t_init))
+            self.w_q = nnx.Param(jnp.asarray(model_config.w_q_init))
+
+    from hrjax import objective
+
+    config = load_config("official_code", ["augment.filler=diffuse", "train.num_steps=10",
+                                           "loss.min_mask_elements=0"])
+    image, _, K = synthetic_batch(2, 32, 64)
+    batch = {"target": jnp.asarray(image[::-1]), "reference": jnp.asarray(image), "K": jnp.asarray(K)}
+    model = Model(nnx.Rngs(0), config.model)
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+    @jax.jit
+    def loss_and_grads(params, step):
+        def loss(params):
+            merged = nnx.merge(graphdef, params, rest, copy=True)
+            return objective.total_loss(merged, batch, config, jax.random.key(2), step)
+
+        return jax.value_and_grad(loss, has_aux=True)(params)
+
+    (loss, terms), grads = loss_and_grads(params, jnp.asarray(5))  # start_fraction 0.5 of 10
+    (_, off_terms), off_grads = loss_and_grads(params, jnp.asarray(4))
+    assert float(terms["augment/active"]) == 1.0 and float(off_terms["augment/active"]) == 0.0
+    assert {"aug/inv/m1/trans", "aug/inv/m2/rot", "aug/inv/total"} <= set(terms)
+    np.testing.assert_allclose(float(terms["aug/total"]),
+                               float(terms["aug/inv/total"]) + sum(
+                                   float(terms[f"aug/m{m}/{d}"]) * np.exp(-w) + w
+                                   for m in (1, 2) for d, w in (("trans", 0.0), ("rot", -2.5))),
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(loss), float(terms["unsupervised"]) + 1.0 * float(terms["augment"]),
+                               rtol=1e-6)
+    assert float(grads["w_q"][...]) != 0.0 and float(off_grads["w_q"][...]) == 0.0
+    for leaf in jax.tree.leaves(grads):
+        assert np.isfinite(np.asarray(leaf)).all()
