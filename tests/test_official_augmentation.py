@@ -640,3 +640,16 @@ def test_total_loss_with_the_official_recipe_through_the_gate():
     assert float(grads["w_q"][...]) != 0.0 and float(off_grads["w_q"][...]) == 0.0
     for leaf in jax.tree.leaves(grads):
         assert np.isfinite(np.asarray(leaf)).all()
+
+
+def test_padding_keys_follow_the_example_keys():
+    """With per-example keys (the train step's, from global example indices) each example's
+    padding noise depends on its own key only, so N devices draw what one device draws; the
+    noise is independent of the poses drawn from the same keys."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(4))
+    whole = jax.jit(augment.padding_keys, static_argnums=1)(keys, 4)
+    for i in range(4):
+        part = augment.padding_keys(keys[i : i + 1], 1)
+        np.testing.assert_array_equal(jax.random.key_data(part[0]), jax.random.key_data(whole[i]))
+        assert not np.array_equal(jax.random.key_data(whole[i]), jax.random.key_data(keys[i]))
+    assert augment.padding_keys(jax.random.key(1), 3).shape == (3,)
