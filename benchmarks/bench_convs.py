@@ -44,12 +44,18 @@ ENCODER_CHANNELS = (64, 64, 128, 256, 512)
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 
 
-def encoder_convs(prefix: str, n: int, h: int, w: int, cin: int) -> list[tuple]:
-    """(name, count, (N, H, W, Cin), Cout, k, stride, pad) of torchvision's ResNet18."""
-    convs = [(f"{prefix}.conv1", 1, (n, h, w, cin), 64, 7, 2, 3)]
-    h, w, c = h // 4, w // 4, 64
-    convs.append((f"{prefix}.layer1", 4, (n, h, w, c), 64, 3, 1, 1))
-    for i, cout in enumerate(ENCODER_CHANNELS[2:]):
+def _scaled(channels, width: float) -> tuple[int, ...]:
+    return tuple(max(1, round(c * width)) for c in channels)
+
+
+def encoder_convs(prefix: str, n: int, h: int, w: int, cin: int, width: float = 1.0) -> list[tuple]:
+    """(name, count, (N, H, W, Cin), Cout, k, stride, pad) of torchvision's ResNet18 (channels
+    times ``width``)."""
+    enc = _scaled(ENCODER_CHANNELS, width)
+    convs = [(f"{prefix}.conv1", 1, (n, h, w, cin), enc[0], 7, 2, 3)]
+    h, w, c = h // 4, w // 4, enc[0]
+    convs.append((f"{prefix}.layer1", 4, (n, h, w, c), enc[1], 3, 1, 1))
+    for i, cout in enumerate(enc[2:]):
         convs.append((f"{prefix}.layer{i + 2}.stride2", 1, (n, h, w, c), cout, 3, 2, 1))
         convs.append((f"{prefix}.layer{i + 2}.downsample", 1, (n, h, w, c), cout, 1, 2, 0))
         h, w, c = h // 2, w // 2, cout
@@ -57,24 +63,27 @@ def encoder_convs(prefix: str, n: int, h: int, w: int, cin: int) -> list[tuple]:
     return convs
 
 
-def network_convs(batch: int, height: int, width: int) -> list[tuple]:
-    """All convolutions of a train step with one PoseNet (both directions: 2B examples)."""
+def network_convs(batch: int, height: int, width: int, net_width: float = 1.0) -> list[tuple]:
+    """All convolutions of a train step with one PoseNet (both directions: 2B examples), the
+    networks' channels times ``net_width``."""
     n = 2 * batch
-    convs = encoder_convs("depth.encoder", n, height, width, 3)
+    enc, dec = _scaled(ENCODER_CHANNELS, net_width), _scaled(DECODER_CHANNELS, net_width)
+    convs = encoder_convs("depth.encoder", n, height, width, 3, net_width)
     for i in range(4, -1, -1):  # Monodepth2's decoder; its reflect-padded 3x3s timed with zero padding
         h, w = height >> (i + 1), width >> (i + 1)
-        cin = ENCODER_CHANNELS[4] if i == 4 else DECODER_CHANNELS[i + 1]
-        convs.append((f"depth.upconv{i}_0", 1, (n, h, w, cin), DECODER_CHANNELS[i], 3, 1, 1))
-        skip = ENCODER_CHANNELS[i - 1] if i > 0 else 0
-        convs.append((f"depth.upconv{i}_1", 1, (n, 2 * h, 2 * w, DECODER_CHANNELS[i] + skip), DECODER_CHANNELS[i], 3, 1, 1))
+        cin = enc[4] if i == 4 else dec[i + 1]
+        convs.append((f"depth.upconv{i}_0", 1, (n, h, w, cin), dec[i], 3, 1, 1))
+        skip = enc[i - 1] if i > 0 else 0
+        convs.append((f"depth.upconv{i}_1", 1, (n, 2 * h, 2 * w, dec[i] + skip), dec[i], 3, 1, 1))
         if i < 4:
-            convs.append((f"depth.dispconv{i}", 1, (n, 2 * h, 2 * w, DECODER_CHANNELS[i]), 1, 3, 1, 1))
-    convs += encoder_convs("pose.encoder", n, height, width, 6)
+            convs.append((f"depth.dispconv{i}", 1, (n, 2 * h, 2 * w, dec[i]), 1, 3, 1, 1))
+    convs += encoder_convs("pose.encoder", n, height, width, 6, net_width)
     h, w = height // 32, width // 32
+    pose = max(1, round(256 * net_width))
     convs += [
-        ("pose.squeeze", 1, (n, h, w, 512), 256, 1, 1, 0),
-        ("pose.pose0_1", 2, (n, h, w, 256), 256, 3, 1, 1),
-        ("pose.pose2", 1, (n, h, w, 256), 6, 1, 1, 0),
+        ("pose.squeeze", 1, (n, h, w, enc[4]), pose, 1, 1, 0),
+        ("pose.pose0_1", 2, (n, h, w, pose), pose, 3, 1, 1),
+        ("pose.pose2", 1, (n, h, w, pose), 6, 1, 1, 0),
     ]
     return convs
 

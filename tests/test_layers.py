@@ -14,10 +14,14 @@ from hrjax.models.layers import (
     BN_EPSILON,
     BN_MOMENTUM,
     BatchNorm,
+    conv_general_dilated,
+    decoder_conv,
     encoder_conv,
     max_pool_3x3_s2,
+    patches_conv,
     space_to_depth_conv,
     stem_conv_general_dilated,
+    use_patches,
 )
 
 
@@ -136,6 +140,129 @@ def test_encoder_stem_input_gradient_matches_plain_conv():
     grad = jax.jit(jax.grad(lambda x: jnp.sum(jnp.tanh(stem(x)))))(x)
     expected = jax.grad(lambda x: jnp.sum(jnp.tanh(plain(x))))(x)
     np.testing.assert_allclose(grad, expected, rtol=1e-5, atol=1e-5)
+
+
+# (H, W, kernel, strides, padding): the networks' deepest features (padded input no larger
+# than the kernel), stride 2, odd sizes, 1x1 kernels, non-square kernels, asymmetric and
+# cropping (negative) paddings, larger inputs.
+PATCHES_CASES = [(2, 3, (3, 3), (1, 1), ((1, 1), (1, 1))), (1, 1, (3, 3), (1, 1), ((1, 1), (1, 1))),
+                 (4, 6, (3, 3), (2, 2), ((1, 1), (1, 1))), (3, 5, (3, 3), (2, 2), ((1, 1), (1, 1))),
+                 (2, 3, (1, 1), (1, 1), ((0, 0), (0, 0))), (5, 7, (1, 1), (2, 2), ((0, 0), (0, 0))),
+                 (7, 9, (3, 2), (2, 1), ((2, 0), (0, 1))), (6, 5, (2, 3), (1, 2), ((0, 1), (2, 1))),
+                 (9, 8, (3, 3), (1, 1), ((-1, 1), (1, 0))), (12, 13, (5, 5), (1, 1), ((2, 2), (2, 2)))]
+
+
+def _patches_case(h, w, kernel_hw, channels=3, out_features=4):
+    rng = np.random.default_rng(h * 100 + w + kernel_hw[0])
+    x = rng.standard_normal((2, h, w, channels))
+    kernel = rng.standard_normal((*kernel_hw, channels, out_features))
+    return x, kernel
+
+
+def _lax_conv(x, kernel, strides, padding):
+    return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=NHWC_HWIO)
+
+
+def _hrjax_conv(x, kernel, strides, padding):
+    numbers = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, NHWC_HWIO)
+    return conv_general_dilated(x, kernel, strides, padding, dimension_numbers=numbers)
+
+
+@pytest.mark.parametrize("conv", [patches_conv, _hrjax_conv], ids=["patches_conv", "conv_general_dilated"])
+@pytest.mark.parametrize("case", PATCHES_CASES)
+def test_patches_conv_values_and_gradients_match_lax(case, conv):
+    h, w, kernel_hw, strides, padding = case
+    with jax.enable_x64(True):
+        x, kernel = _patches_case(h, w, kernel_hw)
+        expected, expected_vjp = jax.vjp(lambda x, k: _lax_conv(x, k, strides, padding), x, kernel)
+        value, vjp = jax.vjp(jax.jit(lambda x, k: conv(x, k, strides, padding)), x, kernel)
+        assert value.shape == expected.shape and value.dtype == jnp.float64
+        np.testing.assert_allclose(value, expected, rtol=0, atol=1e-12)
+        cotangent = np.random.default_rng(1).standard_normal(expected.shape)
+        for got, want in zip(jax.jit(vjp)(cotangent), expected_vjp(cotangent)):
+            assert got.shape == want.shape
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_conv_general_dilated_gradients_match_numerical_jacobians():
+    with jax.enable_x64(True):
+        x, kernel = _patches_case(3, 4, (3, 3), channels=2, out_features=3)
+        padding = ((1, 1), (1, 1))
+        assert use_patches(x.shape, kernel.shape, (1, 1), padding)
+        check_grads(lambda x, k: _hrjax_conv(x, k, (1, 1), padding), (x, kernel), order=2, modes=["rev"],
+                    atol=1e-6, rtol=1e-6)
+
+
+def test_use_patches_picks_outputs_no_larger_than_the_kernel():
+    pad1, pad0 = ((1, 1), (1, 1)), ((0, 0), (0, 0))
+    assert use_patches((8, 2, 3, 512), (3, 3, 512, 512), (1, 1), pad1)  # ResNet18's layer4 at 64x96
+    assert use_patches((8, 4, 6, 256), (3, 3, 256, 512), (2, 2), pad1)  # its stride-2 entry: 2x3 out
+    assert use_patches((8, 1, 40, 64), (3, 3, 64, 64), (1, 1), pad1)  # short, however wide
+    assert not use_patches((8, 3, 3, 8), (1, 1, 8, 8), (2, 2), pad0)  # 2x2 out of a 1x1 kernel: 2 > 1
+    assert not use_patches((8, 4, 6, 256), (3, 3, 256, 256), (1, 1), pad1)  # layer3 at 64x96: 4x6 out
+    assert not use_patches((8, 16, 52, 64), (3, 3, 64, 64), (1, 1), pad1)  # layer1 at 64x208
+
+
+def test_conv_general_dilated_passes_other_convolutions_to_lax():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((1, 2, 3, 2)).astype(np.float32)
+    kernel = rng.standard_normal((3, 3, 2, 4)).astype(np.float32)
+    numbers = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, NHWC_HWIO)
+    for padding, dilation, groups in (("SAME", None, 1), (((1, 1), (1, 1)), (2, 2), 1), (((1, 1), (1, 1)), None, 2)):
+        k = kernel[:, :, :1] if groups == 2 else kernel
+        text = jax.jit(lambda x, k: conv_general_dilated(
+            x, k, (1, 1), padding, rhs_dilation=dilation, dimension_numbers=numbers,
+            feature_group_count=groups)).trace(x, k).lower(lowering_platforms=("cpu",)).as_text()
+        assert "stablehlo.convolution" in text
+        got = conv_general_dilated(x, k, (1, 1), padding, rhs_dilation=dilation, dimension_numbers=numbers,
+                                   feature_group_count=groups)
+        expected = jax.lax.conv_general_dilated(x, k, (1, 1), padding, rhs_dilation=dilation,
+                                                dimension_numbers=numbers, feature_group_count=groups)
+        np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("platform, convolutions", [("cpu", 0), ("cuda", 3), ("tpu", 3)])
+def test_small_conv_form_per_platform(platform, convolutions):
+    """CPU runs a convolution on the deepest features, its value and both gradients, as matrix
+    products; GPU and TPU keep lax's three convolutions."""
+    x, kernel = jnp.ones((8, 2, 3, 16)), jnp.ones((3, 3, 16, 16))
+
+    def loss(x, kernel):
+        return jnp.sum(jnp.tanh(_hrjax_conv(x, kernel, (1, 1), ((1, 1), (1, 1)))))
+
+    text = jax.jit(jax.grad(loss, argnums=(0, 1))).trace(x, kernel).lower(lowering_platforms=(platform,)).as_text()
+    assert text.count("stablehlo.convolution") == convolutions
+    assert ("stablehlo.dot_general" in text) == (platform == "cpu")
+
+
+def test_large_conv_keeps_lax_on_cpu():
+    x, kernel = jnp.ones((2, 16, 20, 8)), jnp.ones((3, 3, 8, 8))
+    text = jax.jit(lambda x: _hrjax_conv(x, kernel, (1, 1), ((1, 1), (1, 1)))).trace(x).lower(
+        lowering_platforms=("cpu",)).as_text()
+    assert text.count("stablehlo.convolution") == 1
+
+
+@pytest.mark.parametrize("make", [
+    lambda: encoder_conv(16, 8, 3, 2, 1, rngs=nnx.Rngs(0)),
+    lambda: decoder_conv(16, 8, 3, 1, rngs=nnx.Rngs(0)),
+], ids=["encoder_conv", "decoder_conv"])
+def test_network_convs_use_patches_on_small_inputs(make):
+    """encoder_conv and decoder_conv: lax's output and gradients on a (2, 3) feature map, with no
+    convolution left in the CPU program."""
+    conv, plain = make(), make()
+    plain.conv_general_dilated = jax.lax.conv_general_dilated
+    x = np.random.default_rng(3).standard_normal((4, 2, 3, 16)).astype(np.float32)
+
+    def loss(module, x):
+        return jnp.sum(jnp.tanh(module(x)))
+
+    np.testing.assert_allclose(conv(x), plain(x), rtol=1e-5, atol=1e-5)
+    grads = jax.jit(nnx.grad(loss, argnums=(0, 1)))(conv, x)
+    expected = nnx.grad(loss, argnums=(0, 1))(plain, x)
+    for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(expected)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    text = jax.jit(lambda x: loss(conv, x)).trace(x).lower(lowering_platforms=("cpu",)).as_text()
+    assert "stablehlo.convolution" not in text
 
 
 def _batch_norms(features: int, axis_name=None):

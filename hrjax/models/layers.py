@@ -43,9 +43,10 @@ def _pad_pairs(padding: int) -> tuple[tuple[int, int], tuple[int, int]]:
 
 def encoder_conv(
     in_features: int, out_features: int, kernel_size: int, stride: int, padding: int, *, rngs: nnx.Rngs,
-    conv_general_dilated=jax.lax.conv_general_dilated,
+    conv_general_dilated=None,
 ) -> nnx.Conv:
-    """A bias-free convolution with explicit symmetric zero padding (torchvision ResNet)."""
+    """A bias-free convolution with explicit symmetric zero padding (torchvision ResNet); its
+    ``conv_general_dilated`` is hrjax's (``conv_general_dilated`` below) unless given."""
     return nnx.Conv(
         in_features,
         out_features,
@@ -54,7 +55,7 @@ def encoder_conv(
         padding=_pad_pairs(padding),
         use_bias=False,
         kernel_init=_kaiming_normal_fan_out,
-        conv_general_dilated=conv_general_dilated,
+        conv_general_dilated=conv_general_dilated or _conv_general_dilated,
         rngs=rngs,
     )
 
@@ -62,7 +63,8 @@ def encoder_conv(
 def decoder_conv(
     in_features: int, out_features: int, kernel_size: int, padding: int, *, rngs: nnx.Rngs
 ) -> nnx.Conv:
-    """A stride-1 convolution with bias, zero padding and torch.nn.Conv2d's default init."""
+    """A stride-1 convolution with bias, zero padding and torch.nn.Conv2d's default init
+    (hrjax's ``conv_general_dilated``)."""
     return nnx.Conv(
         in_features,
         out_features,
@@ -71,6 +73,7 @@ def decoder_conv(
         use_bias=True,
         kernel_init=_torch_default_kernel,
         bias_init=_uniform(1.0 / math.sqrt(in_features * kernel_size * kernel_size)),
+        conv_general_dilated=_conv_general_dilated,
         rngs=rngs,
     )
 
@@ -164,6 +167,115 @@ def stem_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=No
             dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
             precision=precision, **kwargs)
     return _stem_conv(lhs, rhs, tuple((int(lo), int(hi)) for lo, hi in padding))
+
+
+def _direct_conv(x, kernel, strides, padding):
+    return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC_HWIO)
+
+
+def patches_conv(x: ArrayLike, kernel: ArrayLike, strides: tuple[int, int], padding) -> jax.Array:
+    """A convolution written as the matrix product of its input patches with the kernel.
+
+    (B, H, W, C) x (kh, kw, C, O), ``strides`` (sh, sw), ``padding`` ((top, bottom), (left, right))
+    -> the same (B, Ho, Wo, O) as ``lax.conv_general_dilated(x, kernel, strides, padding)``: the
+    kh kw strided windows of the padded input side by side, (B, Ho, Wo, kh kw C), times the
+    kernel as a (kh kw C, O) matrix. Its gradients are a matrix product (the kernel's) and a
+    matrix product followed by shifted sums (the input's), no convolution.
+    """
+    x, kernel = jnp.asarray(x), jnp.asarray(kernel)
+    batch, _, _, channels = x.shape
+    kh, kw, _, out_features = kernel.shape
+    (sh, sw), ((top, bottom), (left, right)) = strides, padding
+    zero = jnp.zeros((), x.dtype)
+    # lax.pad crops where a padding is negative, as the convolution does.
+    x = jax.lax.pad(x, zero, ((0, 0, 0), (top, bottom, 0), (left, right, 0), (0, 0, 0)))
+    out_h, out_w = (x.shape[1] - kh) // sh + 1, (x.shape[2] - kw) // sw + 1
+    windows = [
+        jax.lax.slice(x, (0, i, j, 0), (batch, i + (out_h - 1) * sh + 1, j + (out_w - 1) * sw + 1, channels),
+                      (1, sh, sw, 1))
+        for i in range(kh) for j in range(kw)
+    ]
+    patches = windows[0] if len(windows) == 1 else jnp.concatenate(windows, axis=-1)
+    matrix = kernel.reshape(kh * kw * channels, out_features)  # HWIO: rows in (i, j, c) order
+    return jax.lax.dot_general(patches, matrix, (((3,), (0,)), ((), ())))
+
+
+def use_patches(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...], strides: tuple[int, int],
+                padding) -> bool:
+    """Whether an NHWC convolution of these static shapes runs as ``patches_conv`` on CPU: where
+    its output is no taller or no wider than the kernel.
+
+    There XLA's CPU convolutions (and their gradients) run up to 40 times slower than the same
+    work as a matrix product: the deepest features of small images (512 channels at 2x3 for
+    64x96 images; ``benchmarks/bench_conv_forms.py``, docs/performance.md). Elsewhere lax's
+    convolution is as fast or faster, several times so on wide maps with few channels.
+    """
+    (top, bottom), (left, right) = padding
+    out_h = (x_shape[1] + top + bottom - kernel_shape[0]) // strides[0] + 1
+    out_w = (x_shape[2] + left + right - kernel_shape[1]) // strides[1] + 1
+    return out_h <= kernel_shape[0] or out_w <= kernel_shape[1]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _cpu_patches_conv(x, kernel, strides, padding):
+    return on_cpu(lambda x, k: patches_conv(x, k, strides, padding),
+                  lambda x, k: _direct_conv(x, k, strides, padding))(x, kernel)
+
+
+def _cpu_patches_conv_fwd(x, kernel, strides, padding):
+    return _cpu_patches_conv(x, kernel, strides, padding), (x, kernel)
+
+
+def _cpu_patches_conv_bwd(strides, padding, residuals, cotangent):
+    def grads(conv):
+        return lambda x, kernel, cotangent: jax.vjp(lambda x, k: conv(x, k, strides, padding), x, kernel)[1](
+            cotangent)
+
+    # Residuals are the inputs: the patches are recomputed here rather than kept (kh kw times
+    # the input) from the forward pass.
+    return on_cpu(grads(patches_conv), grads(_direct_conv))(*residuals, cotangent)
+
+
+_cpu_patches_conv.defvjp(_cpu_patches_conv_fwd, _cpu_patches_conv_bwd)
+
+
+def _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
+                precision, kwargs) -> bool:
+    """An undilated, ungrouped NHWC x HWIO convolution with explicit padding and default options."""
+    return (
+        lhs.ndim == 4
+        and not isinstance(padding, str)
+        and all(d is None or all(v == 1 for v in d) for d in (lhs_dilation, rhs_dilation))
+        and feature_group_count == 1
+        and precision is None
+        and all(v is None for v in kwargs.values())
+        and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC_HWIO)
+    )
+
+
+def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                         dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
+    """``lax.conv_general_dilated`` for ``nnx.Conv``, as ``patches_conv`` (values and both
+    gradients) on CPU where ``use_patches`` says so for the static shapes; lax's otherwise.
+
+    GPUs and TPUs always get lax's convolution (``on_cpu``); so do dilated, grouped and
+    non-NHWC convolutions, string paddings and explicit precisions.
+    """
+    lhs, rhs = jnp.asarray(lhs), jnp.asarray(rhs)
+    if _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
+                   precision, kwargs):
+        pads = tuple((int(lo), int(hi)) for lo, hi in padding)
+        strides = tuple(int(s) for s in window_strides)
+        if use_patches(lhs.shape, rhs.shape, strides, pads):
+            return _cpu_patches_conv(lhs, rhs, strides, pads)
+    return jax.lax.conv_general_dilated(
+        lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
+        dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
+        precision=precision, **kwargs)
+
+
+# The constructors above take an argument of that name.
+_conv_general_dilated = conv_general_dilated
 
 
 @functools.partial(jax.checkpoint, static_argnums=(5,))
