@@ -27,7 +27,7 @@ def make_batch(batch: int, height: int, width: int, seed: int = 0) -> dict[str, 
     }
 
 
-def make_config(num_pose_nets: int, augment: bool, height: int, width: int):
+def make_config(num_pose_nets: int, augment: bool, height: int, width: int, config: str = CONFIG):
     from hrjax.config import load_config
 
     overrides = [
@@ -39,13 +39,14 @@ def make_config(num_pose_nets: int, augment: bool, height: int, width: int):
     ]
     # --set KEY=VALUE of the command line, through the environment so that the memory workers see it.
     overrides += json.loads(os.environ.get(EXTRA_OVERRIDES_ENV, "[]"))
-    return load_config(CONFIG, overrides)
+    return load_config(config, overrides)
 
 
 class HrjaxStep:
     """The production step on one device, state donated; ``__call__`` runs one step."""
 
-    def __init__(self, num_pose_nets: int, augment: bool, height: int, width: int, *, donate: bool = True):
+    def __init__(self, num_pose_nets: int, augment: bool, height: int, width: int, *, donate: bool = True,
+                 config: str = CONFIG):
         import jax
         from jax.sharding import NamedSharding, PartitionSpec
 
@@ -53,7 +54,7 @@ class HrjaxStep:
         from hrjax.train.state import DATA_AXIS, create_train_state
         from hrjax.train.step import make_global_step, make_train_step
 
-        config = make_config(num_pose_nets, augment, height, width)
+        config = make_config(num_pose_nets, augment, height, width, config)
         graphdef, state = create_train_state(config)
         mesh = jax.make_mesh((1,), (DATA_AXIS,), devices=jax.devices()[:1])
         # Placed as the train loop places it; a state on the default device would compile the

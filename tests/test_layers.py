@@ -13,6 +13,7 @@ from jax.test_util import check_grads
 from hrjax.models.layers import (
     BN_EPSILON,
     BN_MOMENTUM,
+    CONV_PATCHES_ENV,
     BatchNorm,
     conv_general_dilated,
     decoder_conv,
@@ -235,8 +236,10 @@ def test_small_conv_form_per_platform(platform, convolutions):
     assert ("stablehlo.dot_general" in text) == (platform == "cpu")
 
 
-def test_large_conv_keeps_lax_on_cpu():
-    x, kernel = jnp.ones((2, 16, 20, 8)), jnp.ones((3, 3, 8, 8))
+@pytest.mark.parametrize("shape, switch", [((2, 16, 20, 8), "1"), ((2, 2, 3, 8), "0")])
+def test_conv_keeps_lax_on_cpu_for_large_inputs_or_when_switched_off(shape, switch, monkeypatch):
+    monkeypatch.setenv(CONV_PATCHES_ENV, switch)
+    x, kernel = jnp.ones(shape), jnp.ones((3, 3, 8, 8))
     text = jax.jit(lambda x: _hrjax_conv(x, kernel, (1, 1), ((1, 1), (1, 1)))).trace(x).lower(
         lowering_platforms=("cpu",)).as_text()
     assert text.count("stablehlo.convolution") == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -200,6 +201,16 @@ def patches_conv(x: ArrayLike, kernel: ArrayLike, strides: tuple[int, int], padd
     return jax.lax.dot_general(patches, matrix, (((3,), (0,)), ((), ())))
 
 
+# "0" traces every convolution with lax's form (the benchmarks compare the two in one process).
+CONV_PATCHES_ENV = "HRJAX_CONV_PATCHES"
+
+
+def patches_enabled() -> bool:
+    """Whether ``conv_general_dilated`` may pick ``patches_conv``: unless $HRJAX_CONV_PATCHES is 0
+    (read at trace time)."""
+    return os.environ.get(CONV_PATCHES_ENV, "1") != "0"
+
+
 def use_patches(x_shape: tuple[int, ...], kernel_shape: tuple[int, ...], strides: tuple[int, int],
                 padding) -> bool:
     """Whether an NHWC convolution of these static shapes runs as ``patches_conv`` on CPU: where
@@ -259,10 +270,11 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     gradients) on CPU where ``use_patches`` says so for the static shapes; lax's otherwise.
 
     GPUs and TPUs always get lax's convolution (``on_cpu``); so do dilated, grouped and
-    non-NHWC convolutions, string paddings and explicit precisions.
+    non-NHWC convolutions, string paddings and explicit precisions, and all of them when
+    ``patches_enabled()`` is false.
     """
     lhs, rhs = jnp.asarray(lhs), jnp.asarray(rhs)
-    if _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
+    if patches_enabled() and _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
                    precision, kwargs):
         pads = tuple((int(lo), int(hi)) for lo, hi in padding)
         strides = tuple(int(s) for s in window_strides)
