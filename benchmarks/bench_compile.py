@@ -30,9 +30,16 @@ from hrjax import xla_options  # noqa: E402
 from train_steps import HrjaxStep  # noqa: E402
 
 
-def parse_options(text: str) -> dict[str, str]:
-    """"A=1;B=x" -> {"A": "1", "B": "x"}."""
-    return dict(item.split("=", 1) for item in text.split(";") if item)
+def _value(text: str):
+    """"true"/"false" -> bool (XLA takes no other spelling of a bool), digits -> int, else text."""
+    if text in ("true", "false"):
+        return text == "true"
+    return int(text) if text.lstrip("-").isdigit() else text
+
+
+def parse_options(text: str) -> dict:
+    """"A=1;B=true" -> {"A": 1, "B": True}."""
+    return {key: _value(value) for key, value in (item.split("=", 1) for item in text.split(";") if item)}
 
 
 def timed(fn):

@@ -8,7 +8,7 @@ compiled with ``hrjax.xla_options``; the forms are timed interleaved, one call o
 round, and the table gives their medians, patches / lax, and the form ``use_patches`` picks.
 The totals weight each convolution by how often the networks use it.
 
-    python benchmarks/bench_conv_forms.py [--height 64 --width 96 --net-width 1.0 --batch 4] [--ynn]
+    python benchmarks/bench_conv_forms.py [--height 64 --width 96 --net-width 1.0 --batch 4] [--ynn] [--taps]
 """
 
 from __future__ import annotations

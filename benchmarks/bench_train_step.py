@@ -23,10 +23,9 @@ timed rows do not, since that setting would apply to the torch step in the same 
 Rows by name have their own config and size, whatever ``--shapes`` says: ``demo`` is the demo's
 step (``cpu_tiny``: quarter-width networks, 64x192, M = 2 + augmentation), ``M1@64x96`` and
 ``M1@128x416`` the paper's networks with one PoseNet at those sizes. A ``/no_patches`` suffix
-traces the step with ``HRJAX_CONV_PATCHES=0`` (no convolution as patches times a matrix),
-``/no_stem_blocks`` with ``HRJAX_STEM_BLOCKS=0`` (the stems' forward pass and kernel gradient in
-the direct form), ``/no_conv_forms`` with both; ``--compare VARIANT`` times each row against
-that variant of itself instead of torch,
+traces the step with ``HRJAX_CONV_PATCHES=0`` (no convolution as patches times a matrix);
+``--compare VARIANT`` (``no_patches``, ``no_kernels``) times each row against that variant of
+itself instead of torch,
 both steps built in this process and interleaved, so the ratio is the lever's payoff. The
 small-scale summary at the end gives the demo's GFLOP/s against the paper networks' at 128x416
 and the paper networks' time at 64x96 against 128x416, where those rows ran.
@@ -67,7 +66,7 @@ from common import (  # noqa: E402
 
 from hrjax import xla_options  # noqa: E402
 from hrjax.kernels import ENV_SWITCH  # noqa: E402
-from hrjax.models.layers import CONV_PATCHES_ENV, STEM_BLOCKS_ENV  # noqa: E402
+from hrjax.models.layers import CONV_PATCHES_ENV  # noqa: E402
 from train_steps import BATCH, CONFIG, EXTRA_OVERRIDES_ENV, HrjaxStep, TorchStep  # noqa: E402
 
 try:  # torch is optional
@@ -87,9 +86,7 @@ NAMED_ROWS = {
     "M1@128x416": (CONFIG, 1, False, 128, 416),
 }
 # variant suffix: (environment switch, value), read when the step is traced
-VARIANTS = {"no_kernels": {ENV_SWITCH: "0"}, "no_patches": {CONV_PATCHES_ENV: "0"},
-            "no_stem_blocks": {STEM_BLOCKS_ENV: "0"},
-            "no_conv_forms": {CONV_PATCHES_ENV: "0", STEM_BLOCKS_ENV: "0"}}
+VARIANTS = {"no_kernels": {ENV_SWITCH: "0"}, "no_patches": {CONV_PATCHES_ENV: "0"}}
 
 
 @contextlib.contextmanager
@@ -258,7 +255,7 @@ def main(argv=None) -> int:
                                                       "demo", "M1@64x96"],
                         help="M1, M2, M2+aug, ... at each of --shapes, or a name with its own size: "
                         f"{', '.join(NAMED_ROWS)}; a /no_kernels suffix traces that step with HRJAX_CPU_KERNELS=0 "
-                        "(the payoff of the C++ kernels), /no_patches, /no_stem_blocks, /no_conv_forms the conv levers off")
+                        "(the payoff of the C++ kernels), /no_patches with HRJAX_CONV_PATCHES=0")
     parser.add_argument("--compare", choices=sorted(VARIANTS),
                         help="time each row against itself with that switch off (both built here, "
                         "interleaved) instead of against torch")

@@ -14,7 +14,6 @@ from hrjax.models.layers import (
     BN_EPSILON,
     BN_MOMENTUM,
     CONV_PATCHES_ENV,
-    STEM_BLOCKS_ENV,
     BatchNorm,
     conv_general_dilated,
     decoder_conv,
@@ -22,7 +21,6 @@ from hrjax.models.layers import (
     max_pool_3x3_s2,
     patches_conv,
     space_to_depth_conv,
-    stem_blocks_everywhere,
     stem_conv_general_dilated,
     use_patches,
 )
@@ -89,46 +87,18 @@ def _stem(x, kernel, padding):
     return stem_conv_general_dilated(x, kernel, (2, 2), padding, dimension_numbers=numbers)
 
 
-@pytest.mark.parametrize("blocks", ["1", "0"])
 @pytest.mark.parametrize("case", STRIDE2_CASES)
-def test_stem_conv_values_and_gradients_match_lax(case, blocks, monkeypatch):
-    monkeypatch.setenv(STEM_BLOCKS_ENV, blocks)  # the cases have 5 output features: block form by default
+def test_stem_conv_values_and_gradients_match_lax(case):
     with jax.enable_x64(True):
         x, kernel, padding = _stride2_case(*case)
         cotangent = np.random.default_rng(1).standard_normal(_lax_stride2(x, kernel, padding).shape)
         value, vjp = jax.vjp(jax.jit(lambda x, k: _stem(x, k, padding)), x, kernel)
         expected, expected_vjp = jax.vjp(lambda x, k: _lax_stride2(x, k, padding), x, kernel)
+        np.testing.assert_array_equal(value, expected)  # the forward pass is lax's own
         x_grad, kernel_grad = vjp(cotangent)
         expected_x_grad, expected_kernel_grad = expected_vjp(cotangent)
         np.testing.assert_allclose(x_grad, expected_x_grad, rtol=0, atol=1e-12)
-        if blocks == "0":  # the forward pass and kernel gradient are lax's own
-            np.testing.assert_array_equal(value, expected)
-            np.testing.assert_array_equal(kernel_grad, expected_kernel_grad)
-        else:
-            np.testing.assert_allclose(value, expected, rtol=0, atol=1e-12)
-            np.testing.assert_allclose(kernel_grad, expected_kernel_grad, rtol=0, atol=1e-12)
-
-
-def test_stem_blocks_only_below_the_paper_width(monkeypatch):
-    assert stem_blocks_everywhere(16) and not stem_blocks_everywhere(64)
-    monkeypatch.setenv(STEM_BLOCKS_ENV, "0")
-    assert not stem_blocks_everywhere(16)
-
-
-@pytest.mark.parametrize("features, platform, strided", [(16, "cpu", 0), (64, "cpu", 2), (16, "cuda", 2),
-                                                         (16, "tpu", 2)])
-def test_stem_forward_and_kernel_gradient_form_per_platform(features, platform, strided):
-    """Few output features: CPU runs the forward pass and the kernel gradient as stride-1
-    convolutions on 2x2 blocks; the paper's 64 features, GPU and TPU keep lax's stride-2 ones."""
-    x, kernel = jnp.ones((2, 32, 48, 3)), jnp.ones((7, 7, 3, features))
-
-    def loss(kernel):
-        return jnp.sum(jnp.tanh(_stem(x, kernel, ((3, 3), (3, 3)))))
-
-    text = jax.jit(jax.grad(loss)).trace(kernel).lower(lowering_platforms=(platform,)).as_text()
-    assert text.count("stablehlo.convolution") == 2  # the forward pass and the kernel gradient
-    # The direct forms: a stride-2 forward pass, a kernel gradient with a 2-dilated cotangent.
-    assert text.count("stride = [2, 2]") + text.count("rhs_dilate = [2, 2]") == strided
+        np.testing.assert_array_equal(kernel_grad, expected_kernel_grad)
 
 
 def test_stem_conv_gradients_match_numerical_jacobians():
@@ -167,7 +137,7 @@ def test_encoder_stem_input_gradient_matches_plain_conv():
     stem = encoder_conv(6, 8, 7, 2, 3, rngs=nnx.Rngs(0), conv_general_dilated=stem_conv_general_dilated)
     plain = encoder_conv(6, 8, 7, 2, 3, rngs=nnx.Rngs(0))
     x = np.random.default_rng(2).standard_normal((2, 32, 48, 6)).astype(np.float32)
-    np.testing.assert_allclose(stem(x), plain(x), rtol=1e-5, atol=1e-5)  # block form: 8 features
+    np.testing.assert_array_equal(stem(x), plain(x))
     grad = jax.jit(jax.grad(lambda x: jnp.sum(jnp.tanh(stem(x)))))(x)
     expected = jax.grad(lambda x: jnp.sum(jnp.tanh(plain(x))))(x)
     np.testing.assert_allclose(grad, expected, rtol=1e-5, atol=1e-5)

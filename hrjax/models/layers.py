@@ -116,68 +116,37 @@ def space_to_depth_conv(x: ArrayLike, kernel: ArrayLike, padding) -> jax.Array:
     return jax.lax.conv_general_dilated(blocks, kernel, (1, 1), "VALID", dimension_numbers=_NHWC_HWIO)
 
 
-# "0" keeps the stem's forward pass and kernel gradient in the direct form at every width.
-STEM_BLOCKS_ENV = "HRJAX_STEM_BLOCKS"
-# Below this many output features the block form's forward pass and kernel gradient are faster
-# on CPU too (docs/performance.md); at 64 (the paper's stems) neither form wins throughout.
-STEM_BLOCK_FEATURES = 64
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _stem_conv(x, kernel, padding):
+    return _direct_stride2_conv(x, kernel, padding)
 
 
-def stem_blocks_everywhere(out_features: int) -> bool:
-    """Whether a stem with ``out_features`` runs its forward pass and kernel gradient in the block
-    form on CPU (its input gradient always does): below STEM_BLOCK_FEATURES, unless
-    $HRJAX_STEM_BLOCKS is 0 (read at trace time)."""
-    return out_features < STEM_BLOCK_FEATURES and os.environ.get(STEM_BLOCKS_ENV, "1") != "0"
+def _stem_conv_fwd(x, kernel, padding):
+    return _direct_stride2_conv(x, kernel, padding), (x, kernel)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _stem_conv(x, kernel, padding, blocks):
-    direct = functools.partial(_direct_stride2_conv, padding=padding)
-    if not blocks:
-        return direct(x, kernel)
-    return on_cpu(functools.partial(space_to_depth_conv, padding=padding), direct)(x, kernel)
-
-
-def _stem_conv_fwd(x, kernel, padding, blocks):
-    return _stem_conv(x, kernel, padding, blocks), (x, kernel)
-
-
-def _stem_conv_bwd(padding, blocks, residuals, cotangent):
+def _stem_conv_bwd(padding, residuals, cotangent):
     x, kernel = residuals
 
-    def grads(use_blocks, wrt):
+    def input_grad(use_blocks):
         conv = space_to_depth_conv if use_blocks else _direct_stride2_conv
-
-        def vjp(x, kernel, cotangent):
-            if wrt == 0:
-                return jax.vjp(lambda x: conv(x, kernel, padding), x)[1](cotangent)[0]
-            return jax.vjp(lambda kernel: conv(x, kernel, padding), kernel)[1](cotangent)[0]
-
-        return vjp
+        return lambda x, kernel, cotangent: jax.vjp(lambda x: conv(x, kernel, padding), x)[1](cotangent)[0]
 
     # XLA's CPU convolutions run the direct form's input gradient several times slower than the
     # block form's (docs/performance.md); GPUs and TPUs keep the direct form.
-    x_grad = on_cpu(grads(True, 0), grads(False, 0))(x, kernel, cotangent)
-    kernel_grad = on_cpu(grads(blocks, 1), grads(False, 1))(x, kernel, cotangent)
+    x_grad = on_cpu(input_grad(True), input_grad(False))(x, kernel, cotangent)
+    kernel_grad = jax.vjp(lambda kernel: _direct_stride2_conv(x, kernel, padding), kernel)[1](cotangent)[0]
     return x_grad, kernel_grad
 
 
 _stem_conv.defvjp(_stem_conv_fwd, _stem_conv_bwd)
 
 
-def stem_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
-                              dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
-    """``lax.conv_general_dilated`` for ``nnx.Conv`` whose input gradient, for an undilated
-    stride-2 NHWC convolution with explicit padding, is that of ``space_to_depth_conv`` on CPU;
-    so are its values and kernel gradient where ``stem_blocks_everywhere`` says so (few output
-    features), the direct convolution's otherwise. Anything else goes to lax.
-    The encoders' 7x7 stems use it: a PoseNet after the first takes a warped view whose gradient
-    reaches the earlier PoseNets and the depth.
-    """
-    lhs, rhs = jnp.asarray(lhs), jnp.asarray(rhs)
-    plain = (
-        tuple(window_strides) == (2, 2)
-        and lhs.ndim == 4
+def _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
+                precision, kwargs) -> bool:
+    """An undilated, ungrouped NHWC x HWIO convolution with explicit padding and default options."""
+    return (
+        lhs.ndim == 4
         and not isinstance(padding, str)
         and all(d is None or all(v == 1 for v in d) for d in (lhs_dilation, rhs_dilation))
         and feature_group_count == 1
@@ -185,13 +154,26 @@ def stem_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=No
         and all(v is None for v in kwargs.values())
         and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC_HWIO)
     )
+
+
+def stem_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                              dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
+    """``lax.conv_general_dilated`` for ``nnx.Conv`` whose input gradient, for an undilated
+    stride-2 NHWC convolution with explicit padding, is that of ``space_to_depth_conv``.
+
+    Values and the kernel gradient are the direct convolution's; anything else goes to lax.
+    The encoders' 7x7 stems use it: a PoseNet after the first takes a warped view whose gradient
+    reaches the earlier PoseNets and the depth.
+    """
+    lhs, rhs = jnp.asarray(lhs), jnp.asarray(rhs)
+    plain = tuple(window_strides) == (2, 2) and _plain_nhwc(
+        lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count, precision, kwargs)
     if not plain:
         return jax.lax.conv_general_dilated(
             lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
             dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
             precision=precision, **kwargs)
-    return _stem_conv(lhs, rhs, tuple((int(lo), int(hi)) for lo, hi in padding),
-                      stem_blocks_everywhere(rhs.shape[-1]))
+    return _stem_conv(lhs, rhs, tuple((int(lo), int(hi)) for lo, hi in padding))
 
 
 def _direct_conv(x, kernel, strides, padding):
@@ -274,20 +256,6 @@ def _cpu_patches_conv_bwd(strides, padding, residuals, cotangent):
 _cpu_patches_conv.defvjp(_cpu_patches_conv_fwd, _cpu_patches_conv_bwd)
 
 
-def _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
-                precision, kwargs) -> bool:
-    """An undilated, ungrouped NHWC x HWIO convolution with explicit padding and default options."""
-    return (
-        lhs.ndim == 4
-        and not isinstance(padding, str)
-        and all(d is None or all(v == 1 for v in d) for d in (lhs_dilation, rhs_dilation))
-        and feature_group_count == 1
-        and precision is None
-        and all(v is None for v in kwargs.values())
-        and dimension_numbers == jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC_HWIO)
-    )
-
-
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
     """``lax.conv_general_dilated`` for ``nnx.Conv``, as ``patches_conv`` (values and both
@@ -298,8 +266,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     ``patches_enabled()`` is false.
     """
     lhs, rhs = jnp.asarray(lhs), jnp.asarray(rhs)
-    if patches_enabled() and _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
-                   precision, kwargs):
+    if patches_enabled() and _plain_nhwc(lhs, rhs, padding, lhs_dilation, rhs_dilation, dimension_numbers,
+                                         feature_group_count, precision, kwargs):
         pads = tuple((int(lo), int(hi)) for lo, hi in padding)
         strides = tuple(int(s) for s in window_strides)
         if use_patches(lhs.shape, rhs.shape, strides, pads):
