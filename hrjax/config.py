@@ -134,6 +134,9 @@ class DataConfig:
     eval_sequence: str = ""
     eval_split_file: str = ""
     eval_gt_depths: str = ""
+    # Training skips an unreadable frame (a warning naming it, data/skipped in metrics.jsonl)
+    # and stops when more than this many distinct examples could not be read.
+    max_skipped: int = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +159,9 @@ class TrainConfig:
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     seed: int = 0
+    # A step with a non-finite loss or gradient changes nothing (train/skipped_steps counts
+    # them); this many in a row stop the run (the learning rate or the data is the likely cause).
+    max_nonfinite_in_a_row: int = 20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,6 +231,10 @@ def validate(config: Config) -> Config:
         fail("augment.start_fraction", "must lie in [0, 1]")
     if config.train.eval_every < 0:
         fail("train.eval_every", "must be non-negative (0 = no held-out evaluation)")
+    if config.data.max_skipped < 0:
+        fail("data.max_skipped", "must be non-negative (0 = stop at the first unreadable frame)")
+    if config.train.max_nonfinite_in_a_row < 1:
+        fail("train.max_nonfinite_in_a_row", "must be at least 1")
     if config.data.eval_frames < 6:
         fail("data.eval_frames", "must be at least 6 (the 5-frame snippet ATE)")
     if config.augment.dilation < 1 or config.augment.dilation % 2 == 0:

@@ -210,21 +210,27 @@ def load_predictor(workdir: str | Path, *, step: int | None = None, batch_size: 
 @dataclasses.dataclass
 class SequencePrediction:
     """depths (N, H, W) float32 (None when not kept); T_ref_from_tgt (N-1, 4, 4) of the pairs
-    (t, t+1); poses (N, 4, 4) camera-to-world chained from frame 0 (identity)."""
+    (t, t+1); poses (N, 4, 4) camera-to-world chained from frame 0 (identity). With frames left
+    out as unreadable, the pairs are those of consecutive frames read (a gap is bridged)."""
 
     depths: np.ndarray | None
     T_ref_from_tgt: np.ndarray
     poses: np.ndarray
+    frame_indices: np.ndarray | None = None  # (N,) the frames read (others were unreadable)
 
 
-def iterate_sequence(predictor: Predictor, reader, *, limit: int | None = None
+def iterate_sequence(predictor: Predictor, reader, *, limit: int | None = None, on_unreadable=None
                      ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Yields (frame indices (b,), images (b, H, W, 3), depths (b, H, W), T_ref_from_tgt (b, 4, 4))
     per batch of consecutive frames; the motion of frame i is T_{i-1 <- i} (identity for frame 0).
+
+    ``on_unreadable(index, error)``: frames that cannot be read are reported and left out (the
+    motion across the gap is that of the frames on either side); without it they raise.
     """
     total = len(reader) if limit is None else min(int(limit), len(reader))
     previous = None
-    for images, K, indices in reader.batches(predictor.batch_size):
+    options = {} if on_unreadable is None else {"on_unreadable": on_unreadable}
+    for images, K, indices in reader.batches(predictor.batch_size, **options):
         keep = indices < total
         if not keep.any():
             break
@@ -241,7 +247,7 @@ def iterate_sequence(predictor: Predictor, reader, *, limit: int | None = None
 
 
 def predict_sequence(predictor: Predictor, reader, *, keep_depths: bool = True, limit: int | None = None,
-                     progress: bool = False, on_batch=None) -> SequencePrediction:
+                     progress: bool = False, on_batch=None, on_unreadable=None) -> SequencePrediction:
     """Depth of every frame and the trajectory chained from the consecutive pairs (t, t+1).
 
     ``on_batch(indices, depths)``, when given, sees every batch's frame indices and depths as
@@ -250,14 +256,16 @@ def predict_sequence(predictor: Predictor, reader, *, keep_depths: bool = True, 
     from hrjax.eval.odometry import chain_relative_poses
 
     total = len(reader) if limit is None else min(int(limit), len(reader))
-    depths, motions = [], []
+    depths, motions, read = [], [], []
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=total, desc="predict", unit="frame")
     try:
-        for indices, _, batch_depths, batch_motions in iterate_sequence(predictor, reader, limit=limit):
+        for indices, _, batch_depths, batch_motions in iterate_sequence(predictor, reader, limit=limit,
+                                                                        on_unreadable=on_unreadable):
+            read.append(indices)
             if on_batch is not None:
                 on_batch(indices, batch_depths)
             if keep_depths:
@@ -268,8 +276,11 @@ def predict_sequence(predictor: Predictor, reader, *, keep_depths: bool = True, 
     finally:
         if bar is not None:
             bar.close()
+    if not motions:
+        raise HrjaxError(f"none of the {total} frames could be read")
     T = np.concatenate(motions)[1:].astype(np.float64)
-    return SequencePrediction(np.concatenate(depths) if keep_depths else None, T, chain_relative_poses(T))
+    return SequencePrediction(np.concatenate(depths) if keep_depths else None, T, chain_relative_poses(T),
+                              np.concatenate(read))
 
 
 __all__ = [

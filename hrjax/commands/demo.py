@@ -197,6 +197,13 @@ def run(args: argparse.Namespace) -> int:
     if workdir.exists() and not workdir.is_dir():
         raise HrjaxError(f"--workdir {workdir}: exists and is not a folder")
     config = demo_config(args.config, args.overrides, args.steps, args.test_frames, args.eval_every)
+    from hrjax.train.workdir_lock import hold_workdir
+
+    with hold_workdir(workdir, "hrjax demo"):  # before rendering: a second demo there refuses at once
+        return _run_in(workdir, config, args)
+
+
+def _run_in(workdir: Path, config, args: argparse.Namespace) -> int:
     progress = not args.no_progress
     started = time.perf_counter()
 

@@ -7,12 +7,18 @@ config.json). Writes OUT/depth/<frame>.png (16-bit, depth x 1000 in the model's 
 to 65535; monocular depth is up to scale) and/or OUT/depth/<frame>.npy (float32), colour-mapped
 previews OUT/preview/<frame>.png, and OUT/trajectory.txt: one KITTI row (camera-to-world 3x4)
 per frame, chained from the predicted motions of consecutive frames, frame 0 at the origin.
+
+A frame that cannot be read is skipped with a warning (``--strict``: a one-line error instead):
+trajectory.txt then has the indexed form (13 columns, the frame index first, as kitti-odom-eval
+reads it) without a row for that frame, the motion across the gap is predicted from the frames
+on either side, and OUT/trajectory_missing.txt lists the missing frames and the pairs bridged.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +27,7 @@ from hrjax.errors import HrjaxError
 
 
 DEPTH_PNG_SCALE = 1000.0  # 16-bit PNG value = depth * 1000 ("millimetres" of the model's units)
+MISSING_FILE = "trajectory_missing.txt"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, metavar="N", help="only the first N frames")
     parser.add_argument("--batch-size", type=int, default=4, metavar="B", help="frames per network call (default 4)")
     parser.add_argument("--json", metavar="OUT.json", help="write a summary (frames, files, checkpoint) as JSON")
+    parser.add_argument("--strict", action="store_true",
+                        help="stop at a frame that cannot be read (default: skip it with a warning)")
     parser.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
 
 
@@ -88,7 +97,7 @@ class VideoFrames:
     def __len__(self) -> int:
         return len(self.images)
 
-    def batches(self, batch_size: int, num_threads: int = 2, prefetch: int = 2):
+    def batches(self, batch_size: int, num_threads: int = 2, prefetch: int = 2, on_unreadable=None):
         for start in range(0, len(self), batch_size):
             indices = np.arange(start, min(start + batch_size, len(self)))
             yield self.images[indices], self.K[indices], indices
@@ -129,6 +138,20 @@ def _resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return 1.0 / disparity
 
 
+def write_missing(path: Path, missing: list[tuple[int, str]], names: list[str], read: np.ndarray) -> None:
+    """OUT/trajectory_missing.txt: the frames left out and, per gap, the pair that bridges it."""
+    read = [int(i) for i in read]
+    lines = ["# frames that could not be read: trajectory.txt has no row for them (its first column is the",
+             "# frame index); the pairs (i-1, i) and (i, i+1) of a missing frame i are replaced by the pair",
+             "# of the frames read on either side of the gap", "# index name reason"]
+    lines += [f"{index} {names[index]} {reason}" for index, reason in missing]
+    for before, after in zip(read, read[1:]):
+        if after - before > 1:
+            lines.append(f"# gap: pairs ({names[before]}, {names[before + 1]}) .. ({names[after - 1]}, {names[after]}) "
+                         f"missing, bridged by ({names[before]}, {names[after]})")
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
 def run(args: argparse.Namespace) -> int:
     from hrjax.eval.trajectory_io import save_trajectory
     from hrjax.inference import load_predictor, predict_sequence
@@ -167,11 +190,24 @@ def run(args: argparse.Namespace) -> int:
                 np.save(depth_dir / f"{name}.npy", depth.astype(np.float32))
             save_depth_png(preview_dir / f"{name}.png", depth)
 
-    poses = predict_sequence(predictor, reader, keep_depths=False, limit=total,
-                             progress=not args.no_progress, on_batch=write_batch).poses
-    save_trajectory(out / "trajectory.txt", poses)
-    print(f"{total} frames from {args.images} (checkpoint step {predictor.step} of {predictor.workdir}, "
-          f"intrinsics {calib}) -> {out}")
+    missing: list[tuple[int, str]] = []
+
+    def skip_frame(index, err):
+        missing.append((int(index), " ".join(str(err).split())))
+        print(f"hrjax predict: warning: skipping frame {names[index]}: {missing[-1][1]}", file=sys.stderr, flush=True)
+
+    prediction = predict_sequence(predictor, reader, keep_depths=False, limit=total, progress=not args.no_progress,
+                                  on_batch=write_batch, on_unreadable=None if args.strict else skip_frame)
+    poses = prediction.poses
+    (out / MISSING_FILE).unlink(missing_ok=True)  # of an earlier run into the same folder
+    if missing:
+        save_trajectory(out / "trajectory.txt", poses, frame_indices=prediction.frame_indices)
+        write_missing(out / MISSING_FILE, missing, names, prediction.frame_indices)
+    else:
+        save_trajectory(out / "trajectory.txt", poses)
+    print(f"{len(poses)} frames from {args.images} (checkpoint step {predictor.step} of {predictor.workdir}, "
+          f"intrinsics {calib}) -> {out}"
+          + (f"; {len(missing)} unreadable frame(s) skipped, listed in {out / MISSING_FILE}" if missing else ""))
     print(f"  depth: {depth_dir} ({args.format}, {'full size' if args.full_size else f'{config.data.width}x{config.data.height}'}),"
           f" previews: {preview_dir}, trajectory: {out / 'trajectory.txt'} ({len(poses)} rows, up to scale)")
     if args.json:
@@ -181,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
             "preview_dir": str(preview_dir), "trajectory": str(out / "trajectory.txt"), "format": args.format,
             "depth_png_scale": DEPTH_PNG_SCALE, "network_size": [config.data.height, config.data.width],
             "full_size": bool(args.full_size),
+            "missing_frames": [{"index": i, "name": names[i], "reason": r} for i, r in missing],
         }
         try:
             Path(args.json).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")

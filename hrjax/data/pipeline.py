@@ -4,11 +4,19 @@ The stream is a pure function of (seed, position): example k of the stream (k = 
 batch_size + j) comes from epoch e = k // N at slot i = k % N, its source index is
 ``permutation(seed, e)[i]`` and its flip ``coin(seed, e)[i]``. Resuming at ``position`` gives
 exactly the batches a straight run would have produced from there (batches may straddle epochs).
+
+An example that cannot be read (``max_skipped`` set: a missing, truncated or corrupt frame) is
+replaced by the next source index that loads (i + 1, i + 2, ... with the same flip), so the
+stream stays a function of (seed, position, the set of unreadable files): a resume handed the
+unreadable examples found so far (``known_unreadable``) gives the same batches and counts.
 """
 
 from __future__ import annotations
 
 import collections
+import sys
+import threading
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Protocol
 
@@ -45,6 +53,11 @@ class BatchIterator:
       shard: (index, count): this host's part of every batch. The stream is the one of the
         whole (global) batch; each of the ``count`` hosts loads slice ``index`` of it, so N hosts
         together see exactly the batches one host would.
+      max_skipped: None: a failing ``load`` raises (the batch comes next again). A number: an
+        example whose load raises HrjaxError or OSError (an unreadable frame) is replaced by the
+        next index that loads, with one warning naming the file (``warn``, default stderr); more
+        than ``max_skipped`` distinct unreadable examples is an HrjaxError.
+      known_unreadable: (index, reason) pairs found earlier (a checkpoint's), skipped at once.
 
     ``.position`` counts the batches yielded so far (including the resume offset). Call
     ``close()`` (or use it as a context manager) to stop the threads.
@@ -52,7 +65,9 @@ class BatchIterator:
 
     def __init__(self, source: PairSourceLike, batch_size: int, seed: int, position: int = 0,
                  num_threads: int = 2, flip: bool = True, prefetch: int = 2,
-                 shard: tuple[int, int] = (0, 1)):
+                 shard: tuple[int, int] = (0, 1), max_skipped: int | None = None,
+                 known_unreadable: Iterable[tuple[int, str]] = (),
+                 warn: Callable[[str], None] | None = None):
         if batch_size < 1:
             raise HrjaxError(f"batch_size must be positive, got {batch_size}")
         index, count = (int(x) for x in shard)
@@ -73,6 +88,12 @@ class BatchIterator:
         self._next_to_submit = self.position
         self._pending: collections.deque[list[Future]] = collections.deque()
         self._epochs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.max_skipped = None if max_skipped is None else int(max_skipped)
+        # unreadable: what the yielded batches met (checkpointed); _seen: also the prefetched ones'
+        self.unreadable: dict[int, str] = {int(i): str(r) for i, r in known_unreadable}
+        self._seen = dict(self.unreadable)
+        self._seen_lock = threading.Lock()
+        self._warn = warn or (lambda line: print(line, file=sys.stderr, flush=True))
         self._pool = ThreadPoolExecutor(max(1, int(num_threads)), thread_name_prefix="hrjax-data")
         self._closed = False
 
@@ -92,10 +113,49 @@ class BatchIterator:
             out.append((int(order[slot]), bool(flips[slot])))
         return out
 
+    @property
+    def skipped(self) -> int:
+        """Distinct unreadable examples met by the batches yielded so far (resumes included)."""
+        return len(self.unreadable)
+
+    def _load_or_replace(self, index: int, flip: bool) -> tuple[dict[str, np.ndarray], dict[int, str]]:
+        """(example, {index: reason} met on the way): ``index``, else the next index that loads."""
+        if self.max_skipped is None:
+            return self.source.load(index, flip), {}
+        met: dict[int, str] = {}
+        for offset in range(self.size):
+            candidate = (index + offset) % self.size
+            with self._seen_lock:
+                reason = self._seen.get(candidate)
+            if reason is not None:
+                met[candidate] = reason
+                continue
+            try:
+                return self.source.load(candidate, flip), met
+            except (HrjaxError, OSError) as err:
+                met[candidate] = " ".join(str(err).split())
+                with self._seen_lock:
+                    self._seen[candidate] = met[candidate]
+            if len(met) > self.max_skipped:
+                break  # __next__ reports it
+        return None, met
+
+    def _take(self, met: dict[int, str]) -> None:
+        """Counts and warns about the unreadable examples a yielded batch met."""
+        for index, reason in met.items():
+            if index not in self.unreadable:
+                self.unreadable[index] = reason
+                self._warn(f"hrjax: warning: skipping example {index}: {reason}")
+        if self.max_skipped is not None and len(self.unreadable) > self.max_skipped:
+            last = list(self.unreadable.values())[-1]
+            raise HrjaxError(
+                f"more than data.max_skipped={self.max_skipped} unreadable examples ({len(self.unreadable)}, "
+                f"the last: {last}); repair or remove the files, or raise data.max_skipped")
+
     def _fill(self) -> None:
         while len(self._pending) < self._prefetch:
             batch = self.examples(self._next_to_submit)
-            self._pending.append([self._pool.submit(self.source.load, i, f) for i, f in batch])
+            self._pending.append([self._pool.submit(self._load_or_replace, i, f) for i, f in batch])
             self._next_to_submit += 1
 
     def __iter__(self) -> BatchIterator:
@@ -107,7 +167,9 @@ class BatchIterator:
         self._fill()
         futures = self._pending.popleft()
         try:
-            examples = [f.result() for f in futures]
+            loaded = [f.result() for f in futures]
+            for _, met in loaded:
+                self._take(met)
         except BaseException:
             # Keep the stream a function of the position: the failed batch comes next again.
             for pending in self._pending:
@@ -116,6 +178,7 @@ class BatchIterator:
             self._pending.clear()
             self._next_to_submit = self.position
             raise
+        examples = [example for example, _ in loaded]
         self.position += 1
         self._fill()
         return {key: np.stack([e[key] for e in examples]) for key in examples[0]}

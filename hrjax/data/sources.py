@@ -132,9 +132,14 @@ class FrameReader:
         for images, _, _ in self.batches(1):
             yield images[0]
 
-    def batches(self, batch_size: int, num_threads: int = 2, prefetch: int = 2
+    def batches(self, batch_size: int, num_threads: int = 2, prefetch: int = 2, on_unreadable=None
                 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Yield (images (B, H, W, 3), K (B, 3, 3), frame indices (B,)) in order; the last batch may be short."""
+        """Yield (images (B, H, W, 3), K (B, 3, 3), frame indices (B,)) in order; the last batch may be short.
+
+        ``on_unreadable(index, error)``, when given, is told of each frame that cannot be read
+        or decoded (HrjaxError, OSError), which is then left out of its batch; without it the
+        error propagates.
+        """
         if batch_size < 1:
             raise HrjaxError(f"batch_size must be positive, got {batch_size}")
         starts = list(range(0, len(self), batch_size))
@@ -146,5 +151,21 @@ class FrameReader:
                     pending.append((indices, [pool.submit(self.__getitem__, i) for i in indices]))
                 if position >= prefetch and pending:
                     indices, futures = pending.pop(0)
-                    images = np.stack([f.result() for f in futures])
-                    yield images, self.K[indices], np.asarray(indices)
+                    images, kept = _readable(indices, futures, on_unreadable)
+                    if kept:
+                        yield np.stack(images), self.K[kept], np.asarray(kept)
+
+
+def _readable(indices, futures, on_unreadable) -> tuple[list[np.ndarray], list[int]]:
+    """The decoded frames of a batch and their indices, the unreadable ones reported and dropped."""
+    images, kept = [], []
+    for index, future in zip(indices, futures):
+        try:
+            images.append(future.result())
+        except (HrjaxError, OSError) as err:
+            if on_unreadable is None:
+                raise
+            on_unreadable(index, err)
+            continue
+        kept.append(index)
+    return images, kept

@@ -4,16 +4,27 @@ Layout of a work directory:
 ```
 DIR/config.json              the config of the latest run (hrjax.config.dumps)
 DIR/checkpoints/<step>/state the TrainState as a flat dict {"params.depth_net...": array}
-DIR/checkpoints/<step>/meta  JSON: step, data_position, config, structure {key: [shape, dtype]}
+DIR/checkpoints/<step>/meta  JSON: step, data_position, config, structure {key: [shape, dtype]},
+                             code_version {hrjax, git}, unreadable_examples [[index, reason]]
 ```
 The flat, dotted keys make a checkpoint readable without hrjax and let a restore compare the
 stored structure with the config's before touching any array, so a checkpoint of another model
 is a one-line HrjaxError (naming the work directory and what differs), not an Orbax traceback.
+
+A damaged checkpoint (a truncated or missing file, unreadable metadata) does not end a resume:
+``restore_newest`` reports it in one line, moves it to DIR/damaged_checkpoints/ (kept for
+inspection, out of Orbax's count) and restores the next older one. The temporary folders of
+saves a killed process never finished are removed when a writable Checkpointer opens.
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import os
+import shutil
+import subprocess
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -28,6 +39,52 @@ from hrjax.errors import HrjaxError
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
+DAMAGED_DIR = "damaged_checkpoints"
+TMP_MARKER = ".orbax-checkpoint-tmp"  # Orbax names a save in progress <step>.orbax-checkpoint-tmp-<n>
+
+
+@functools.cache
+def code_version() -> dict[str, str | None]:
+    """{"hrjax": package version, "git": commit of the source tree or None}: what wrote a
+    checkpoint. Asked of git once per process (milliseconds; None without git or a checkout)."""
+    from hrjax import __version__
+
+    commit = None
+    try:
+        result = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                                capture_output=True, text=True, timeout=5)
+        if result.returncode == 0:
+            commit = result.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"hrjax": __version__, "git": commit}
+
+
+def code_version_warning(meta: Mapping) -> str | None:
+    """A one-line note when the checkpoint was written by another hrjax version or commit."""
+    saved = meta.get("code_version")
+    current = code_version()
+    if not isinstance(saved, Mapping):
+        return f"checkpoint {meta.get('step')} was written by an hrjax that did not record its version"
+    if saved.get("hrjax") == current["hrjax"] and saved.get("git") == current["git"]:
+        return None
+
+    def describe(version: Mapping) -> str:
+        commit = version.get("git")
+        return f"hrjax {version.get('hrjax')}" + (f" (git {commit[:12]})" if commit else "")
+
+    return (f"checkpoint {meta.get('step')} was written by {describe(saved)}, this is {describe(current)}: "
+            "resuming, but the numbers may not continue the same way")
+
+
+def remove_unfinished_saves(directory: Path) -> list[Path]:
+    """Removes the temporary folders of saves that never finished (a killed process); returns them."""
+    if not directory.is_dir():
+        return []
+    unfinished = sorted(p for p in directory.iterdir() if TMP_MARKER in p.name)
+    for path in unfinished:
+        shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
+    return unfinished
 
 
 def _key_name(entry) -> str:
@@ -65,8 +122,15 @@ def write_config(workdir: str | Path, config: Config) -> Path:
     path = Path(workdir) / CONFIG_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     if jax.process_index() == 0:
-        path.write_text(dumps(config) + "\n")
+        write_atomically(path, dumps(config) + "\n")
     return path
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Writes ``text`` to ``path`` so that a reader (or a killed writer) never sees half of it."""
+    partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
+    partial.write_text(text)
+    os.replace(partial, path)
 
 
 def _differences(saved: Mapping, current: Mapping, prefix: str) -> list[str]:
@@ -93,6 +157,10 @@ class Checkpointer:
         self.directory = self.workdir / CHECKPOINT_DIR
         if read_only and not self.directory.is_dir():
             raise HrjaxError(f"work directory {self.workdir}: no checkpoints (no {self.directory})")
+        self.removed_unfinished: list[Path] = []
+        if not read_only and jax.process_index() == 0:
+            # Before the manager lists the steps, so the kept count is the finished ones'.
+            self.removed_unfinished = remove_unfinished_saves(self.directory)
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=not read_only, read_only=read_only,
             enable_async_checkpointing=async_save,
@@ -105,8 +173,11 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def save(self, state, *, data_position: int, config: Config) -> bool:
-        """Saves ``state`` at ``int(state.step)``; returns False when that step is already saved."""
+    def save(self, state, *, data_position: int, config: Config, unreadable_examples=()) -> bool:
+        """Saves ``state`` at ``int(state.step)``; returns False when that step is already saved.
+
+        ``unreadable_examples``: [(source index, reason)] the data stream skipped so far, so a
+        resume skips (and counts) the same ones."""
         step = int(state.step)
         if step in self._manager.all_steps():
             return False
@@ -117,6 +188,8 @@ class Checkpointer:
             "data_position": int(data_position),
             "config": to_dict(config),
             "structure": structure(state),
+            "code_version": code_version(),
+            "unreadable_examples": [[int(i), str(reason)] for i, reason in unreadable_examples],
         }
         self._manager.save(
             step,
@@ -190,6 +263,54 @@ class Checkpointer:
         )
         return unflatten_state(template, restored["state"]), restored["meta"]
 
+    def restore_newest(self, template, config: Config, *, sharding=None, log=None):
+        """(state, meta) of the newest checkpoint that restores, older ones tried in turn.
+
+        A checkpoint that does not restore (a truncated or missing file, unreadable metadata,
+        arrays that do not match its own record) is reported through ``log`` in one line and
+        moved to DIR/damaged_checkpoints/, so that the run saves that step again and the kept
+        count holds. A checkpoint of another model (``check_compatible``) is the user's error and
+        is raised at once. When none restores: HrjaxError listing what was tried.
+        """
+        log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        tried = []
+        for step in sorted(self.all_steps(), reverse=True):
+            try:
+                return self._restore_checked(template, config, step, sharding)
+            except _Incompatible as err:
+                raise err.error from None
+            except Exception as err:  # Orbax raises many types for a damaged folder
+                reason = _reason(err)
+                tried.append(f"{step} ({reason})")
+                log(f"hrjax train: checkpoint {step} does not restore ({reason}); trying the next older one")
+                self._set_aside(step)
+        raise HrjaxError(
+            f"work directory {self.workdir}: no checkpoint restores (tried {'; '.join(tried)}); "
+            f"the damaged ones are in {self.workdir / DAMAGED_DIR}"
+        )
+
+    def _restore_checked(self, template, config: Config, step: int, sharding):
+        meta = self.read_meta(step)
+        try:
+            self.check_compatible(template, config, meta)
+        except HrjaxError as err:
+            raise _Incompatible(err) from None
+        return self.restore(template, config, step=step, sharding=sharding)
+
+    def _set_aside(self, step: int) -> None:
+        """Moves a damaged checkpoint out of the managed folder (kept for inspection)."""
+        if jax.process_index() != 0:
+            return
+        damaged = self.workdir / DAMAGED_DIR
+        damaged.mkdir(exist_ok=True)
+        target = damaged / str(step)
+        suffix = 1
+        while target.exists():
+            target = damaged / f"{step}.{suffix}"
+            suffix += 1
+        os.replace(self.directory / str(step), target)
+        self._manager.reload()
+
     def wait(self) -> None:
         self._manager.wait_until_finished()
 
@@ -202,6 +323,29 @@ class Checkpointer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _Incompatible(Exception):
+    """A checkpoint of another model: not damage, so no older checkpoint is tried."""
+
+    def __init__(self, error: HrjaxError):
+        super().__init__(str(error))
+        self.error = error
+
+
+def _reason(err: BaseException) -> str:
+    """Why a checkpoint did not restore, in a few words (our own errors without their prefix)."""
+    if isinstance(err, HrjaxError):
+        text = str(err).split(": ", 1)[-1]
+        return f"{text}, {_one_line(err.__cause__)}" if err.__cause__ is not None else text
+    return _one_line(err)
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    if len(text) > 160:
+        text = text[:157] + "..."
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
 def load_model(workdir: str | Path, *, step: int | None = None):

@@ -5,6 +5,11 @@ directory with checkpoints resumes from the newest: parameters, BatchNorm statis
 state, step, PRNG key and data position are restored, so k steps + resume + k steps give the
 parameters of 2k straight steps bit for bit. A checkpoint is written every
 ``train.checkpoint_every`` steps and at exit, including Ctrl-C and exceptions.
+
+Faults (docs/fault_tolerance.md): one process trains a work directory at a time (DIR/.lock);
+a damaged newest checkpoint is reported and the next older one resumed; an unreadable frame is
+skipped and counted (``data/skipped``, at most ``data.max_skipped``); a non-finite step changes
+nothing and is counted (``train/skipped_steps``), ``train.max_nonfinite_in_a_row`` of them stop.
 """
 
 from __future__ import annotations
@@ -163,7 +168,9 @@ class MetricsLog:
                     kept.append(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a crash
-        self.path.write_text("".join(f"{line}\n" for line in kept))
+        from hrjax.train.checkpoint import write_atomically
+
+        write_atomically(self.path, "".join(f"{line}\n" for line in kept))  # a kill here loses nothing
 
     def write(self, record: Mapping[str, float]) -> None:
         if not self.enabled:
@@ -224,16 +231,53 @@ def _host_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
 
 
 def _record(step: int, metrics: Mapping[str, float], steps_per_sec: float,
-            data_wait_ms: float = math.nan) -> dict[str, float]:
+            data_wait_ms: float = math.nan, data_skipped: int = 0) -> dict[str, float]:
     """One metrics.jsonl line. ``data/wait_ms``: per step, how long the loop waited for the loader
     after dispatching the step (0 while the loader keeps up; near the step time when it is the
-    bottleneck)."""
+    bottleneck). ``data/skipped``: unreadable examples skipped so far; ``train/skipped_steps``:
+    steps whose update was discarded as non-finite so far (both over the whole run)."""
     record: dict[str, Any] = {"step": step, "loss": metrics["loss"]}
     record.update((k, v) for k, v in metrics.items() if k not in ("loss", "skipped", "nonfinite"))
     record["steps_per_sec"] = steps_per_sec
     record["data/wait_ms"] = data_wait_ms
     record["skipped"] = int(metrics["skipped"])
+    record["train/skipped_steps"] = int(metrics["skipped"])
+    record["data/skipped"] = int(data_skipped)
     return record
+
+
+class NonfiniteGuard:
+    """Counts the non-finite (skipped) steps in a row; more than the config allows stop the run.
+
+    The loop hands it each step's metrics and reads the previous step's flag, which is done by
+    then, so the check does not wait for the step just dispatched.
+    """
+
+    def __init__(self, config: Config):
+        self.limit = int(config.train.max_nonfinite_in_a_row)
+        self.learning_rate = config.optim.learning_rate
+        self.in_a_row = 0
+        self._pending = None  # (step, metrics) not checked yet
+
+    def push(self, step: int, metrics) -> None:
+        self.flush()
+        self._pending = (step, metrics)
+
+    def flush(self) -> None:
+        if self._pending is None:
+            return
+        step, metrics = self._pending
+        self._pending = None
+        self.in_a_row = self.in_a_row + 1 if float(np.asarray(metrics["nonfinite"])) > 0 else 0
+        if self.in_a_row >= self.limit:
+            from hrjax.errors import HrjaxError
+
+            raise HrjaxError(
+                f"steps {step - self.in_a_row + 1}-{step}: {self.in_a_row} steps in a row had a non-finite loss "
+                f"or gradient and changed nothing ({int(np.asarray(metrics['skipped']))} in all; "
+                f"train.max_nonfinite_in_a_row={self.limit}); likely causes: a learning rate too high "
+                f"(optim.learning_rate={self.learning_rate:g}) or bad data (NaN or infinite pixels, a "
+                "degenerate intrinsics matrix)")
 
 
 def last_logged_loss(workdir: str | Path) -> float:
@@ -295,12 +339,21 @@ def train(
     optimizer = make_optimizer(config.optim) if optimizer is None else optimizer
 
     with contextlib.ExitStack() as stack:
+        if jax.process_index() == 0:  # several hosts: process 0 speaks for the run
+            from hrjax.train.workdir_lock import hold_workdir
+
+            stack.enter_context(hold_workdir(workdir))
         checkpointer = ckpt.Checkpointer(
             workdir, keep=config.train.keep_checkpoints, async_save=async_checkpoints
         )
         stack.callback(checkpointer.close)
+        if checkpointer.removed_unfinished:
+            names = ", ".join(p.name for p in checkpointer.removed_unfinished)
+            print(f"hrjax train: removed {len(checkpointer.removed_unfinished)} unfinished save(s) of an "
+                  f"interrupted run in {checkpointer.directory}: {names}", file=sys.stderr, flush=True)
         resumed_from = checkpointer.latest_step()
         position = 0
+        unreadable: list = []
         if resumed_from is None:
             graphdef, state = create_train_state(
                 config, optimizer, model=None if model_fn is None else model_fn()
@@ -310,10 +363,18 @@ def train(
         else:
             # Shapes only: the checkpoint provides every value (no initialisation to pay for).
             graphdef, template = abstract_train_state(config, optimizer, model_fn=model_fn)
-            state, meta = checkpointer.restore(template, config, sharding=dist.replicated(mesh))
+            state, meta = checkpointer.restore_newest(template, config, sharding=dist.replicated(mesh))
+            resumed_from = int(meta["step"])
             position = int(meta["data_position"])
+            unreadable = [tuple(item) for item in meta.get("unreadable_examples", [])]
             if jax.process_index() == 0:
                 print(f"resuming from step {resumed_from} ({checkpointer.directory})", file=sys.stderr)
+                version_note = ckpt.code_version_warning(meta)
+                if version_note:
+                    print(f"hrjax train: WARNING: {version_note}", file=sys.stderr, flush=True)
+                if unreadable:
+                    print(f"hrjax train: {len(unreadable)} unreadable example(s) found before step {resumed_from} "
+                          f"are skipped again (e.g. {unreadable[0][1]})", file=sys.stderr, flush=True)
         body = make_train_step(config, graphdef, loss_fn=loss_fn, optimizer=optimizer)
         global_step = make_global_step(body, mesh)
         ckpt.write_config(workdir, config)
@@ -343,8 +404,15 @@ def train(
             batches = stack.enter_context(
                 BatchIterator(source, config.train.batch_size, seed=config.train.seed,
                               position=position, num_threads=config.data.num_threads,
-                              flip=config.data.flip, shard=(jax.process_index(), jax.process_count()))
+                              flip=config.data.flip, shard=(jax.process_index(), jax.process_count()),
+                              max_skipped=config.data.max_skipped, known_unreadable=unreadable)
             )
+            guard = NonfiniteGuard(config)
+
+            def save(state, step):
+                checkpointer.save(state, data_position=position + step - start, config=config,
+                                  unreadable_examples=sorted(batches.unreadable.items()))
+
             # Compile before the first step and return the compiler's freed heap to the OS
             # before that step runs, so the first step's peak is the step's own and not the
             # compiler's leftovers plus the step's; from then on, large blocks go back to the
@@ -352,6 +420,8 @@ def train(
             budget_start = time.perf_counter()
             deadline = None if max_seconds is None else budget_start + max_seconds
             pending = [dist.shard_batch(next(batches), mesh)]
+            # data/skipped of a step counts up to its own batch, not the one fetched ahead
+            skipped_by_step = [batches.skipped]
             if manage_host_memory:
                 xla_options.map_large_allocations()
             global_step.lower(state, pending[0]).compile()  # the call below reuses it
@@ -366,7 +436,7 @@ def train(
                 tick, tick_step = time.perf_counter(), step
                 data_wait = 0.0  # seconds the loop waited for the loader since the last log line
                 while step < total and (deadline is None or time.perf_counter() < deadline):
-                    batch = pending.pop()
+                    batch, data_skipped = pending.pop(), skipped_by_step.pop()
                     state, metrics = global_step(state, batch)  # dispatched: runs while the
                     step += 1  # next batch is decoded, stacked and copied to the devices below
                     if step < total:
@@ -374,6 +444,8 @@ def train(
                         local = next(batches)
                         data_wait += time.perf_counter() - waited
                         pending.append(dist.shard_batch(local, mesh))
+                        skipped_by_step.append(batches.skipped)
+                    guard.push(step, metrics)  # checks the previous step's flag
                     if bar is not None:
                         bar.step(step)
                     out_of_time = deadline is not None and time.perf_counter() >= deadline
@@ -383,7 +455,7 @@ def train(
                         rate = (step - tick_step) / max(now - tick, 1e-9)
                         wait_ms = 1e3 * data_wait / max(step - tick_step, 1)
                         tick, tick_step, data_wait = now, step, 0.0
-                        metrics_log.write(_record(step, last, rate, wait_ms))
+                        metrics_log.write(_record(step, last, rate, wait_ms, data_skipped))
                         if bar is not None:
                             bar.set_postfix(_postfix(last, evaluations), refresh=False)
                     if evaluator is not None and (
@@ -398,15 +470,16 @@ def train(
                         if bar is not None:
                             bar.set_postfix(_postfix(last, evaluations))
                     if step % config.train.checkpoint_every == 0:
-                        checkpointer.save(state, data_position=position + step - start, config=config)
+                        save(state, step)
                         saved_step = step
+                guard.flush()
                 finished = True
             finally:
                 # Nothing lost on a crash or Ctrl-C: the state of the last completed step is
                 # saved (one batch per step, so the data position follows from the step).
                 try:
                     if saved_step != step:
-                        checkpointer.save(state, data_position=position + step - start, config=config)
+                        save(state, step)
                 except Exception as err:
                     if finished:
                         raise
