@@ -188,3 +188,27 @@ def test_evaluate_pose_checkpoint_short_drive(workdir, predictor, synthetic, kit
     capsys.readouterr()
     err = one_line_error(capsys, main(["evaluate-pose", "--checkpoint", str(workdir), "--root", str(synthetic)]))
     assert "--sequence" in err
+
+
+@pytest.mark.slow
+def test_predict_skips_an_unreadable_frame_or_stops_with_strict(workdir, synthetic, tmp_path, capsys):
+    frames = tmp_path / "seq" / "image_2"
+    shutil.copytree(synthetic / "sequences" / "00" / "image_2", frames)
+    shutil.copy(synthetic / "sequences" / "00" / "calib.txt", tmp_path / "seq" / "calib.txt")
+    bad = sorted(frames.glob("*.png"))[3]
+    bad.write_bytes(bad.read_bytes()[:40])
+    out = tmp_path / "out"
+    rc = main(["predict", "--checkpoint", str(workdir), "--images", str(frames), "--out", str(out), "--no-progress",
+               "--json", str(tmp_path / "p.json")])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert len([line for line in err.splitlines() if "warning: skipping frame" in line and bad.name in line]) == 1
+    trajectory = load_trajectory(out / "trajectory.txt")
+    assert trajectory.indexed and trajectory.frame_indices.tolist() == [0, 1, 2, 4, 5, 6]
+    missing = (out / "trajectory_missing.txt").read_text()
+    assert f"3 {bad.stem} cannot decode image" in missing and "bridged by (000002, 000004)" in missing
+    assert not (out / "depth" / f"{bad.stem}.png").exists() and (out / "depth" / "000004.png").exists()
+    assert json.loads((tmp_path / "p.json").read_text())["missing_frames"][0]["index"] == 3
+    err = one_line_error(capsys, main(["predict", "--checkpoint", str(workdir), "--images", str(frames), "--out",
+                                       str(tmp_path / "strict"), "--strict", "--no-progress"]))
+    assert "cannot decode image" in err and bad.name in err

@@ -313,3 +313,58 @@ def test_non_finite_steps_in_a_row_stop_the_run_pointing_at_the_cause(tmp_path):
     assert "optim.learning_rate" in message and "NaN" in message and "\n" not in message
     with Checkpointer(tmp_path) as checkpointer:
         assert checkpointer.latest_step() is not None  # saved at exit, as at any failure
+
+
+# --- predict on a folder with an unreadable frame -------------------------------------------
+
+def frame_folder(tmp_path, count=6, corrupt=3):
+    """Frames whose every pixel is 25 * index (PNG), a calib.txt, frame ``corrupt`` truncated."""
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(count):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), np.full((32, 64, 3), 25 * i, np.uint8))
+    (tmp_path / "calib.txt").write_text("P0: 50 0 32 0 0 50 16 0 0 0 1 0\n")
+    bad = folder / f"{corrupt:06d}.png"
+    bad.write_bytes(bad.read_bytes()[:30])
+    return folder, bad
+
+
+class MeanShiftPredictor:
+    """A stand-in predictor: depth 1, a motion whose x translation is the pair's brightness step."""
+
+    batch_size = 2
+
+    def predict_depth(self, images):
+        return np.ones(images.shape[:3], np.float32)
+
+    def predict_poses(self, target, reference, K):
+        T = np.tile(np.eye(4, dtype=np.float32), (len(target), 1, 1))
+        T[:, 0, 3] = target.mean(axis=(1, 2, 3)) - reference.mean(axis=(1, 2, 3))
+        return T
+
+
+def test_predict_sequence_leaves_out_an_unreadable_frame_and_bridges_the_gap(tmp_path):
+    from hrjax.data import make_frame_reader
+    from hrjax.inference import predict_sequence
+
+    folder, bad = frame_folder(tmp_path)
+    reader = make_frame_reader("folder", folder, 32, 64, intrinsics_file=tmp_path / "calib.txt")
+    reported = []
+    prediction = predict_sequence(MeanShiftPredictor(), reader, on_unreadable=lambda i, err: reported.append((i, str(err))))
+    assert [i for i, _ in reported] == [3] and bad.name in reported[0][1]
+    assert prediction.frame_indices.tolist() == [0, 1, 2, 4, 5] and len(prediction.poses) == 5
+    np.testing.assert_allclose(prediction.T_ref_from_tgt[:, 0, 3], np.array([25, 25, 50, 25]) / 255, atol=1e-6)
+    with pytest.raises(HrjaxError, match=bad.name):
+        predict_sequence(MeanShiftPredictor(), reader)
+
+
+def test_write_missing_names_the_frames_and_the_bridged_pairs(tmp_path):
+    from hrjax.commands.predict import write_missing
+
+    names = [f"{i:06d}" for i in range(7)]
+    write_missing(tmp_path / "m.txt", [(3, "cannot decode"), (4, "cannot decode")], names, np.array([0, 1, 2, 5, 6]))
+    rows = [line for line in (tmp_path / "m.txt").read_text().splitlines() if not line.startswith("#")]
+    assert rows == ["3 000003 cannot decode", "4 000004 cannot decode"]
+    assert "bridged by (000002, 000005)" in (tmp_path / "m.txt").read_text()

@@ -1,0 +1,147 @@
+"""Fault injection on the real command (`python -m hrjax train --config cpu_test`): kill -9 at
+random moments, a truncated newest checkpoint, a second trainer, a corrupt PNG, a NaN batch.
+
+Marked integration: minutes on 2 cores (every process starts JAX; the lives share a
+compilation cache, so only the first compiles). benchmarks/soak_kills.py is the long version.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import soak_kills  # noqa: E402
+
+pytestmark = pytest.mark.integration
+
+STEPS = 12
+EVERY = 3
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("compiled")
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory, cache):
+    """The uninterrupted run every faulty one is compared with."""
+    workdir = tmp_path_factory.mktemp("straight") / "run"
+    soak_kills.straight_run(workdir, steps=STEPS, checkpoint_every=EVERY, cache=cache)
+    return workdir
+
+
+def train(workdir, cache, *extra, steps=STEPS, wait=True):
+    command = soak_kills.train_command(workdir, steps, EVERY, extra)
+    kwargs = dict(cwd=REPO, env=soak_kills.trainer_env(cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                  text=True)
+    if not wait:
+        return subprocess.Popen(command, **kwargs)
+    return subprocess.run(command, timeout=1800, **kwargs)
+
+
+def metrics(workdir) -> list[dict]:
+    return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_kill_9_at_random_moments_leaves_the_result_of_an_uninterrupted_run(tmp_path, straight, cache):
+    lives = soak_kills.kill_loop(tmp_path / "run", steps=STEPS, checkpoint_every=EVERY, kills=3, seed=1,
+                                 window=2.0, modes=("train", "save", "startup"), cache=cache, logs=tmp_path / "logs")
+    killed = [life for life in lives if life["killed"]]
+    assert len(killed) >= 2, lives  # a life may finish before its kill on a fast machine
+    assert lives[-1]["returncode"] == 0 and lives[-1]["last_logged_step"] == STEPS
+    comparison = soak_kills.compare_final(tmp_path / "run", straight, STEPS)
+    assert comparison["bit_identical"], comparison
+    assert comparison["metrics_losses_identical"]
+    assert soak_kills.checkpoint_entries(tmp_path / "run")[1] == []  # no unfinished save left
+    assert len(soak_kills.checkpoint_entries(tmp_path / "run")[0]) <= 3  # train.keep_checkpoints
+
+
+def test_a_truncated_newest_checkpoint_resumes_from_the_one_before(tmp_path, straight, cache):
+    workdir = tmp_path / "run"
+    first = train(workdir, cache, steps=2 * EVERY)
+    assert first.returncode == 0, first.stderr[-2000:]
+    meta = workdir / "checkpoints" / str(2 * EVERY) / "meta" / "metadata"
+    meta.write_bytes(meta.read_bytes()[:50])
+    second = train(workdir, cache)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert f"checkpoint {2 * EVERY} does not restore" in second.stderr
+    assert f"resuming from step {EVERY}" in second.stderr
+    assert soak_kills.compare_final(workdir, straight, STEPS)["bit_identical"]
+
+
+def test_a_second_trainer_on_a_work_directory_is_refused(tmp_path, cache):
+    workdir = tmp_path / "run"
+    first = train(workdir, cache, steps=1000, wait=False)
+    try:
+        deadline = time.monotonic() + 900
+        while soak_kills.logged_step(workdir) < 1 and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert first.poll() is None, first.stderr.read()[-2000:]
+        second = train(workdir, cache, steps=1000)
+        assert second.returncode == 2
+        err = second.stderr.strip().splitlines()
+        assert err[-1].startswith("hrjax train: error: work directory") and f"pid {first.pid}" in err[-1]
+        assert first.poll() is None  # the first one trains on
+    finally:
+        first.kill()
+        first.wait()
+
+
+def test_a_corrupt_png_in_the_training_frames_is_skipped_and_counted(tmp_path, straight, cache):
+    workdir = tmp_path / "run"
+    shutil.copytree(straight / "synthetic", workdir / "synthetic")
+    frame = sorted((workdir / "synthetic" / "sequences" / "00" / "image_2").glob("*.png"))[4]
+    frame.write_bytes(frame.read_bytes()[:200])
+    result = train(workdir, cache, steps=6)
+    assert result.returncode == 0, result.stderr[-2000:]
+    warnings = [line for line in result.stderr.splitlines() if "skipping example" in line]
+    assert warnings and all(frame.name in line for line in warnings)
+    lines = metrics(workdir)
+    assert lines[-1]["data/skipped"] >= 1 and [m["step"] for m in lines] == list(range(1, 7))
+
+
+def test_a_nan_batch_is_skipped_by_the_real_step(tmp_path, straight):
+    """The full objective of cpu_test on a batch with NaN pixels: the step changes nothing and
+    counts it; the steps around it train."""
+    from hrjax.config import load_config
+    from hrjax.data.pipeline import BatchIterator
+    from hrjax.train.loop import build_source, train as train_loop
+
+    config = load_config("cpu_test", ["train.num_steps=3", "train.checkpoint_every=100", "data.num_threads=1"])
+    workdir = tmp_path / "run"
+    shutil.copytree(straight / "synthetic", workdir / "synthetic")
+    source = build_source(config, workdir)
+    poisoned = BatchIterator(source, config.train.batch_size, seed=config.train.seed).examples(1)[0][0]
+
+    class NaNOnce:
+        """The first load of ``poisoned`` (in the second batch; one loader thread) has NaN pixels."""
+
+        loads = 0
+
+        def __len__(self):
+            return len(source)
+
+        def load(self, index, flip=False):
+            example = source.load(index, flip)
+            if index == poisoned:
+                NaNOnce.loads += 1
+                if NaNOnce.loads == 1:
+                    example["target"] = np.full_like(example["target"], np.nan)
+            return example
+
+    result = train_loop(config, workdir, source=NaNOnce(), progress=False, async_checkpoints=False)
+    lines = metrics(workdir)
+    assert [m["train/skipped_steps"] for m in lines] == [0, 1, 1]
+    assert np.isfinite(lines[0]["loss"]) and np.isfinite(lines[2]["loss"]) and not np.isfinite(lines[1]["loss"])
+    assert result.step == 3
