@@ -120,6 +120,9 @@ def test_unfinished_saves_are_removed_and_the_kept_count_holds(tmp_path, capsys)
     unfinished = tmp_path / "checkpoints" / "6.orbax-checkpoint-tmp-1766250000000"
     unfinished.mkdir()
     (unfinished / "state").mkdir()
+    with Checkpointer(tmp_path) as reader:  # e.g. hrjax predict beside a live trainer: hands off
+        assert reader.all_steps() == [2, 4]
+    assert unfinished.is_dir()
     capsys.readouterr()
     run(tiny_config(8, keep_checkpoints=2), tmp_path)
     assert "removed 1 unfinished save(s)" in capsys.readouterr().err

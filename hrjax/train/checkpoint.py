@@ -152,14 +152,15 @@ class Checkpointer:
     """
 
     def __init__(self, workdir: str | Path, *, keep: int | None = None, async_save: bool = True,
-                 read_only: bool = False):
+                 read_only: bool = False, remove_unfinished: bool = False):
         self.workdir = Path(workdir).absolute()
         self.directory = self.workdir / CHECKPOINT_DIR
         if read_only and not self.directory.is_dir():
             raise HrjaxError(f"work directory {self.workdir}: no checkpoints (no {self.directory})")
         self.removed_unfinished: list[Path] = []
-        if not read_only and jax.process_index() == 0:
-            # Before the manager lists the steps, so the kept count is the finished ones'.
+        if remove_unfinished and not read_only and jax.process_index() == 0:
+            # Only for the work directory's writer (it holds DIR/.lock): a reader such as
+            # hrjax predict must not remove a live trainer's save in progress.
             self.removed_unfinished = remove_unfinished_saves(self.directory)
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=not read_only, read_only=read_only,
@@ -299,16 +300,17 @@ class Checkpointer:
 
     def _set_aside(self, step: int) -> None:
         """Moves a damaged checkpoint out of the managed folder (kept for inspection)."""
-        if jax.process_index() != 0:
-            return
-        damaged = self.workdir / DAMAGED_DIR
-        damaged.mkdir(exist_ok=True)
-        target = damaged / str(step)
-        suffix = 1
-        while target.exists():
-            target = damaged / f"{step}.{suffix}"
-            suffix += 1
-        os.replace(self.directory / str(step), target)
+        if jax.process_index() == 0:
+            damaged = self.workdir / DAMAGED_DIR
+            damaged.mkdir(exist_ok=True)
+            target = damaged / str(step)
+            suffix = 1
+            while target.exists():
+                target = damaged / f"{step}.{suffix}"
+                suffix += 1
+            os.replace(self.directory / str(step), target)
+        if jax.process_count() > 1:  # every host must stop listing it before the next save
+            ocp.multihost.sync_global_processes(f"hrjax_set_aside_{step}")
         self._manager.reload()
 
     def wait(self) -> None:

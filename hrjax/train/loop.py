@@ -344,7 +344,7 @@ def train(
 
             stack.enter_context(hold_workdir(workdir))
         checkpointer = ckpt.Checkpointer(
-            workdir, keep=config.train.keep_checkpoints, async_save=async_checkpoints
+            workdir, keep=config.train.keep_checkpoints, async_save=async_checkpoints, remove_unfinished=True
         )
         stack.callback(checkpointer.close)
         if checkpointer.removed_unfinished:
