@@ -177,6 +177,10 @@ def test_a_second_trainer_is_refused_naming_the_holder(tmp_path, other_holder, c
     err = capsys.readouterr().err.strip()
     assert err.startswith("hrjax train: error: work directory") and f"pid {other_holder.pid}" in err
     assert "\n" not in err
+    assert main(["demo", "--workdir", str(tmp_path / "run"), "--no-progress"]) == 2  # before rendering
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hrjax demo: error: work directory") and f"pid {other_holder.pid}" in err
+    assert not (tmp_path / "run" / "synthetic").exists()
 
 
 def test_a_stale_lock_is_taken_over_with_a_note(tmp_path):
