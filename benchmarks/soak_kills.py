@@ -4,10 +4,12 @@ with an uninterrupted run of the same steps.
     python benchmarks/soak_kills.py --kills 20 --steps 120 --checkpoint-every 5 --out soak_out
     python benchmarks/soak_kills.py --minutes 30 ...
 
-Each life of the trainer is killed with SIGKILL at one of three kinds of moment, drawn at
-random: while it trains (a random delay after its first new step), during a checkpoint save
-(as soon as an Orbax temporary folder appears) or while it starts (a random delay after the
-launch: imports, restore, compilation). After the last kill the run is left to finish. Reports
+Each life of the trainer is killed with SIGKILL at one of these kinds of moment, drawn at
+random: while it trains (``train``: a random delay after its first new step), during a
+checkpoint save (``save``: as soon as an Orbax temporary folder appears) or while it starts
+(``startup``: a random delay after the launch: imports, restore, compilation); ``step`` (a
+random step up to two checkpoint intervals on, for the tests: independent of the machine's
+speed) is not drawn by default. After the last kill the run is left to finish. Reports
 (OUT/soak.json and OUT/soak.md): kills survived, steps lost per kill (the last step logged
 before the kill minus the step the next life resumed from), whether the final train state is
 bit-identical to the uninterrupted run's, and the checkpoint folder's disk use after each kill.
@@ -29,7 +31,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-MODES = ("train", "save", "startup")
+MODES = ("train", "save", "startup")  # drawn by default
+ALL_MODES = (*MODES, "step")
 
 
 def trainer_env(cache: Path) -> dict[str, str]:
@@ -84,7 +87,7 @@ def _wait_for(condition, proc, timeout: float, poll: float) -> bool:
 
 
 def one_life(workdir: Path, command: list[str], env: dict, mode: str | None, rng: random.Random,
-             window: float, log: Path, timeout: float = 900.0) -> dict:
+             window: float, log: Path, timeout: float = 900.0, checkpoint_every: int = 5) -> dict:
     """Runs the trainer once; kills it (SIGKILL) at a ``mode`` moment, or lets it finish (None)."""
     before = logged_step(workdir)
     with open(log, "w") as err:
@@ -95,6 +98,9 @@ def one_life(workdir: Path, command: list[str], env: dict, mode: str | None, rng
         else:
             if mode == "startup":
                 time.sleep(rng.uniform(1.0, window))
+            elif mode == "step":
+                target = before + rng.randint(1, 2 * checkpoint_every)
+                _wait_for(lambda: logged_step(workdir) >= target, proc, timeout, 0.005)
             else:
                 _wait_for(lambda: logged_step(workdir) > before, proc, timeout, 0.02)
                 if mode == "train":
@@ -120,9 +126,10 @@ def one_life(workdir: Path, command: list[str], env: dict, mode: str | None, rng
 
 def kill_loop(workdir: Path, *, steps: int, checkpoint_every: int, kills: int | None = None,
               minutes: float | None = None, seed: int = 0, window: float = 4.0, modes=MODES,
-              cache: Path | None = None, logs: Path | None = None) -> list[dict]:
+              cycle: bool = False, cache: Path | None = None, logs: Path | None = None) -> list[dict]:
     """Lives of the trainer in ``workdir``: killed ``kills`` times (or for ``minutes``), then one
-    that finishes. Returns one record per life; ``steps_lost`` on the killed ones."""
+    that finishes. ``modes`` drawn at random, or in turn with ``cycle``. Returns one record per
+    life; ``steps_lost`` on the killed ones."""
     rng = random.Random(seed)
     cache = cache or workdir.parent / "cache"
     logs = logs or workdir.parent / "logs"
@@ -132,7 +139,9 @@ def kill_loop(workdir: Path, *, steps: int, checkpoint_every: int, kills: int | 
     deadline = None if minutes is None else time.monotonic() + 60 * minutes
     lives = []
     while (kills is None or len(lives) < kills) and (deadline is None or time.monotonic() < deadline):
-        life = one_life(workdir, command, env, rng.choice(modes), rng, window, logs / f"life_{len(lives):03d}.err")
+        mode = modes[len(lives) % len(modes)] if cycle else rng.choice(modes)
+        life = one_life(workdir, command, env, mode, rng, window, logs / f"life_{len(lives):03d}.err",
+                        checkpoint_every=checkpoint_every)
         lives.append(life)
         print(json.dumps({k: life[k] for k in ("mode", "killed", "resumed_from", "last_logged_step", "checkpoints",
                                                 "unfinished_saves")}), flush=True)
@@ -187,7 +196,7 @@ def summary(lives: list[dict], comparison: dict, args: dict) -> dict:
     lost = [life["steps_lost"] for life in killed if "steps_lost" in life]
     return {
         "command": args["command"], "steps": args["steps"], "checkpoint_every": args["checkpoint_every"],
-        "kills": len(killed), "kills_by_mode": {m: sum(life["mode"] == m for life in killed) for m in MODES},
+        "kills": len(killed), "kills_by_mode": {m: sum(life["mode"] == m for life in killed) for m in ALL_MODES},
         "survived": lives[-1]["returncode"] == 0 and lives[-1]["last_logged_step"] == args["steps"],
         "steps_lost": {"per_kill": lost, "max": max(lost, default=0), "mean": sum(lost) / max(len(lost), 1),
                        "over_checkpoint_every": sum(n > args["checkpoint_every"] for n in lost)},

@@ -56,9 +56,9 @@ def metrics(workdir) -> list[dict]:
 
 def test_kill_9_at_random_moments_leaves_the_result_of_an_uninterrupted_run(tmp_path, straight, cache):
     lives = soak_kills.kill_loop(tmp_path / "run", steps=STEPS, checkpoint_every=EVERY, kills=3, seed=1,
-                                 window=2.0, modes=("train", "save", "startup"), cache=cache, logs=tmp_path / "logs")
+                                 window=2.0, modes=("step", "save", "startup"), cycle=True, cache=cache, logs=tmp_path / "logs")
     killed = [life for life in lives if life["killed"]]
-    assert len(killed) >= 2, lives  # a life may finish before its kill on a fast machine
+    assert [life["mode"] for life in killed] == ["step", "save", "startup"], lives
     assert lives[-1]["returncode"] == 0 and lives[-1]["last_logged_step"] == STEPS
     comparison = soak_kills.compare_final(tmp_path / "run", straight, STEPS)
     assert comparison["bit_identical"], comparison
