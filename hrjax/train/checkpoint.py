@@ -22,6 +22,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -339,7 +340,10 @@ def _reason(err: BaseException) -> str:
     """Why a checkpoint did not restore, in a few words (our own errors without their prefix)."""
     if isinstance(err, HrjaxError):
         text = str(err).split(": ", 1)[-1]
-        return f"{text}, {_one_line(err.__cause__)}" if err.__cause__ is not None else text
+        if err.__cause__ is None:
+            return text
+        text = re.sub(r"^checkpoint \d+ (has )?| \(\w+\)$", "", text)  # the step and the type are said anyway
+        return f"{text}: {_one_line(err.__cause__)}"
     return _one_line(err)
 
 
