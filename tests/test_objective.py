@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _stand_ins import StandInModel
 from flax import nnx
 
 from hrjax import losses, objective
@@ -413,46 +414,6 @@ B, H, W = 2, 32, 64
 # The augmentation's plumbing does not depend on the photometric terms' scales: one compiles
 # in a fraction of the time of four.
 ONE_SCALE = LossConfig(num_scales=1)
-
-
-class StandInPoseNet(nnx.Module):
-    """Image statistics of the pair -> BatchNorm -> Linear -> (B, 6) small pose vector."""
-
-    def __init__(self, rngs: nnx.Rngs):
-        self.norm = nnx.BatchNorm(12, rngs=rngs)
-        self.linear = nnx.Linear(12, 6, rngs=rngs)
-
-    def __call__(self, target, reference):
-        features = jnp.concatenate(
-            [
-                jnp.mean(target, axis=(1, 2)),
-                jnp.mean(reference, axis=(1, 2)),
-                jnp.std(target, axis=(1, 2)),
-                jnp.std(reference, axis=(1, 2)),
-            ],
-            axis=-1,
-        )
-        return 0.01 * self.linear(self.norm(features))
-
-
-class StandInDepthNet(nnx.Module):
-    """(B, H, W, 3) -> 4 disparities from a per-pixel linear map of the colour (for plumbing)."""
-
-    def __init__(self, rngs: nnx.Rngs):
-        self.linear = nnx.Linear(3, 1, rngs=rngs)
-
-    def __call__(self, images):
-        disp = 10.0 * jax.nn.sigmoid(self.linear(images)[..., 0]) + 0.01
-        n, h, w = disp.shape
-        return tuple(jax.image.resize(disp, (n, h >> s, w >> s), "linear") for s in range(4))
-
-
-class StandInModel(nnx.Module):
-    def __init__(self, rngs: nnx.Rngs):
-        self.depth_net = StandInDepthNet(rngs)
-        self.pose_nets = nnx.List([StandInPoseNet(rngs), StandInPoseNet(rngs)])
-        self.w_t = nnx.Param(jnp.asarray(0.0))
-        self.w_q = nnx.Param(jnp.asarray(-3.0))
 
 
 @pytest.fixture(scope="module")

@@ -584,38 +584,16 @@ def test_total_loss_with_the_official_recipe_through_the_gate():
     from flax import nnx
 
     from _augment_fixtures import synthetic_batch
-
-    class PoseNet(nnx.Module):
-        def __init__(self, rngs):
-            self.linear = nnx.Linear(6, 6, rngs=rngs)
-
-        def __call__(self, target, reference):
-            features = jnp.concatenate([jnp.mean(target, (1, 2)), jnp.mean(reference, (1, 2))], -1)
-            return 0.01 * self.linear(features)
-
-    class DepthNet(nnx.Module):
-        def __init__(self, rngs):
-            self.linear = nnx.Linear(3, 1, rngs=rngs)
-
-        def __call__(self, images):
-            disp = 10.0 * jax.nn.sigmoid(self.linear(images)[..., 0]) + 0.01
-            n, h, w = disp.shape
-            return tuple(jax.image.resize(disp, (n, h >> s, w >> s), "linear") for s in range(4))
-
-    class Model(nnx.Module):
-        def __init__(self, rngs, model_config):
-            self.depth_net = DepthNet(rngs)
-            self.pose_nets = nnx.List([PoseNet(rngs), PoseNet(rngs)])
-            self.w_t = nnx.Param(jnp.asarray(model_config.w_t_init))
-            self.w_q = nnx.Param(jnp.asarray(model_config.w_q_init))
+    from _stand_ins import StandInModel
 
     from hrjax import objective
 
+    # One scale: the augmentation's plumbing does not depend on the photometric terms' scales.
     config = load_config("official_code", ["augment.filler=diffuse", "train.num_steps=10",
-                                           "loss.min_mask_elements=0"])
+                                           "loss.min_mask_elements=0", "loss.num_scales=1"])
     image, _, K = synthetic_batch(2, 32, 64)
     batch = {"target": jnp.asarray(image[::-1]), "reference": jnp.asarray(image), "K": jnp.asarray(K)}
-    model = Model(nnx.Rngs(0), config.model)
+    model = StandInModel(nnx.Rngs(0), config.model.w_t_init, config.model.w_q_init)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
     @jax.jit
