@@ -82,8 +82,12 @@ def decoder_conv(
 _NHWC_HWIO = ("NHWC", "HWIO", "NHWC")
 
 
+def _direct_conv(x, kernel, strides, padding):
+    return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC_HWIO)
+
+
 def _direct_stride2_conv(x, kernel, padding):
-    return jax.lax.conv_general_dilated(x, kernel, (2, 2), padding, dimension_numbers=_NHWC_HWIO)
+    return _direct_conv(x, kernel, (2, 2), padding)
 
 
 def space_to_depth_conv(x: ArrayLike, kernel: ArrayLike, padding) -> jax.Array:
@@ -174,10 +178,6 @@ def stem_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=No
             dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
             precision=precision, **kwargs)
     return _stem_conv(lhs, rhs, tuple((int(lo), int(hi)) for lo, hi in padding))
-
-
-def _direct_conv(x, kernel, strides, padding):
-    return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC_HWIO)
 
 
 def patches_conv(x: ArrayLike, kernel: ArrayLike, strides: tuple[int, int], padding) -> jax.Array:

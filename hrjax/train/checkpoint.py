@@ -249,6 +249,10 @@ class Checkpointer:
         """
         meta = self.read_meta(step)
         self.check_compatible(template, config, meta)
+        return self._restore_arrays(template, meta, sharding)
+
+    def _restore_arrays(self, template, meta: Mapping, sharding):
+        """(state, meta) of the checkpoint ``meta`` describes, already checked against ``template``."""
 
         def target(leaf):
             leaf_sharding = sharding if sharding is not None else getattr(leaf, "sharding", None)
@@ -297,7 +301,7 @@ class Checkpointer:
             self.check_compatible(template, config, meta)
         except HrjaxError as err:
             raise _Incompatible(err) from None
-        return self.restore(template, config, step=step, sharding=sharding)
+        return self._restore_arrays(template, meta, sharding)
 
     def _set_aside(self, step: int) -> None:
         """Moves a damaged checkpoint out of the managed folder (kept for inspection)."""
