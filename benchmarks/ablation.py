@@ -23,9 +23,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from study import Row, main  # noqa: E402
 
-from hrjax.config import ABSOLUTE_TRANSLATION  # noqa: E402
+from hrjax.config import ABSOLUTE_TRANSLATION, OFFICIAL_DEFAULT_SCHEDULE  # noqa: E402
 
 AUGMENT = ("augment.enabled=true",)
+# Every piece of the official augmentation recipe (img_aug2, augmentation_loss,
+# compute_aug_loss_inv, PoseNetPWC2 and train.py's defaults) on hrjax's default objective:
+# sharpened depth, collision mask, 4x4 H2, Gaussian padding, the inverse chain with the negated
+# label, per-component translation and Euler distances, w_t = 0 / w_r = -2.5, alpha_4 = 1,
+# rotation only, a coin per batch at 0.5 from the first step.
+OFFICIAL_AUGMENTATION = (
+    *AUGMENT, "augment.sharpen_depth=true", "augment.collision_mask=true", "augment.dilation_4x4=true",
+    "augment.padding=gauss", "augment.inverse_chain=true", "augment.inverse_label=negated",
+    "loss.augment_translation_distance=component_mean", "loss.augment_rotation_distance=euler",
+    "model.w_t_init=0", "model.w_q_init=-2.5", "loss.augment_weight=1.0", *OFFICIAL_DEFAULT_SCHEDULE,
+)
 ROWS = {row.name: row for row in [
     Row("single_posenet", ("model.num_pose_nets=1", "augment.enabled=false"), "M = 1"),
     Row("all_depth_all_pose", ("model.num_pose_nets=2", "loss.stop_depth_coarse=false", "augment.enabled=false"),
@@ -42,11 +53,22 @@ ROWS = {row.name: row for row in [
     Row("paper_order", ("model.num_pose_nets=2", "loss.stop_depth_coarse=true", *AUGMENT,
                         "loss.compose_order=paper"),
         "the full method with the paper's literal composition T^r_m T_m"),
+    Row("official_augmentation", ("model.num_pose_nets=2", "loss.stop_depth_coarse=true", *OFFICIAL_AUGMENTATION,
+                                  "augment.translation=false"),
+        "stop_depth + the official code's augmentation recipe (rotation only)"),
+    Row("official_augmentation_6dof", ("model.num_pose_nets=2", "loss.stop_depth_coarse=true",
+                                       *OFFICIAL_AUGMENTATION, "augment.translation=true"),
+        "the official recipe with hrjax's 6-DoF relative translations"),
+    Row("equilibrium_weights", ("model.num_pose_nets=2", "loss.stop_depth_coarse=true", *AUGMENT,
+                                "model.w_t_init=-4", "model.w_q_init=-5"),
+        "the full method with w_t, w_q started near their logged equilibrium"),
 ]}
 # The steps of Table III, each against the row before it.
 COMPARE = [("single_posenet", "all_depth_all_pose"), ("all_depth_all_pose", "stop_depth"),
            ("stop_depth", "augmentation"), ("augmentation", "three_posenets"),
-           ("augmentation", "augmentation_absolute"), ("augmentation", "paper_order")]
+           ("augmentation", "augmentation_absolute"), ("augmentation", "paper_order"),
+           ("stop_depth", "official_augmentation"), ("stop_depth", "official_augmentation_6dof"),
+           ("stop_depth", "equilibrium_weights"), ("augmentation", "official_augmentation")]
 
 if __name__ == "__main__":
     sys.exit(main(

@@ -309,8 +309,11 @@ class BatchNorm(nnx.BatchNorm):
                 mean, mean_sq = jax.lax.pmean(jnp.stack([mean, mean_sq]), self.axis_name)
             var = jnp.maximum(0.0, mean_sq - jax.lax.square(mean))
             momentum = self.momentum
-            self.mean[...] = jax.lax.stop_gradient(momentum * self.mean[...] + (1 - momentum) * mean)
-            self.var[...] = jax.lax.stop_gradient(momentum * self.var[...] + (1 - momentum) * var)
+            # set_value, not `[...] =`: flax's indexed store compares the shardings of the old and
+            # new value, and a tracer's missing sharding builds an error message that walks the
+            # whole trace (half of the step's tracing time at 40 BatchNorms).
+            self.mean.set_value(jax.lax.stop_gradient(momentum * self.mean[...] + (1 - momentum) * mean))
+            self.var.set_value(jax.lax.stop_gradient(momentum * self.var[...] + (1 - momentum) * var))
         return _normalize(x, mean, var, self.scale[...], self.bias[...], self.epsilon)
 
 

@@ -138,8 +138,15 @@ def _init_model_state(model_config: ModelConfig, seed: int):
     from hrjax.models import load_pretrained_encoders
 
     fresh = dataclasses.replace(model_config, pretrained_encoder="")
-    graphdef, _, _ = split_model(nnx.eval_shape(lambda: build_model(fresh, seed=seed)))
-    params, batch_stats = _run_once(lambda: split_model(build_model(fresh, seed=seed))[1:])
+    graphdefs = []  # the static half, kept from the one trace (an eval_shape would build it again)
+
+    def init():
+        graphdef, params, batch_stats = split_model(build_model(fresh, seed=seed))
+        graphdefs.append(graphdef)
+        return params, batch_stats
+
+    params, batch_stats = _run_once(init)
+    (graphdef,) = graphdefs
     if pretrained_path(model_config):
         model = nnx.merge(graphdef, params, batch_stats)
         load_pretrained_encoders(model, model_config.pretrained_encoder)
