@@ -39,7 +39,7 @@ def trainer_env(cache: Path) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     # JAX's compilation cache only: the C++ kernels stay in the machine's hrjax cache (built once).
     env.update(JAX_PLATFORMS="cpu", JAX_DISABLE_MOST_OPTIMIZATIONS="1", HRJAX_COMPILATION_CACHE="1",
-               JAX_COMPILATION_CACHE_DIR=str(cache / "compiled"), PYTHONPATH=str(REPO))
+               JAX_COMPILATION_CACHE_DIR=str(cache), PYTHONPATH=str(REPO))
     return env
 
 

@@ -35,8 +35,16 @@ REPO = Path(__file__).resolve().parents[1]
 WORLDS = ("synthetic", "kitti06")
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "a1")
 POSE_KEYS = ("rpe_trans", "rpe_rot", "ate_5frame", "ate")
-HEADLINE = {"synthetic": ("abs_rel", "a1", "rpe_trans", "rpe_rot", "ate_5frame"),
-            "kitti06": ("rpe_rot", "rpe_trans", "ate", "ate_5frame")}
+# The headline pose metric: the 5-frame ATE (scaled per snippet) averaged over the last two
+# held-out evaluations, so that one evaluation's oscillation does not decide a row.
+LAST_TWO = "ate_5frame_last2"
+DERIVED_KEYS = (LAST_TWO,)
+HEADLINE = {"synthetic": ("abs_rel", "a1", "rpe_trans", "rpe_rot", LAST_TWO),
+            "kitti06": ("rpe_rot", "rpe_trans", "ate", LAST_TWO)}
+HIGHER_IS_BETTER = ("a1",)
+# Pose outcomes are bimodal (a run learns the motion or does not): a run whose RPE translation
+# ends above this (metres per frame pair) is counted as a failure beside the means.
+FAILED_RPE_TRANS = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,8 +182,22 @@ def _entries(results: list[dict], row: str, world: str, steps: int) -> list[dict
     return [e for e in results if e["row"] == row and e["world"] == world and e["steps"] == steps]
 
 
+def _last_two_evaluations(entry: dict, key: str) -> float:
+    """Mean of held-out ``key`` (its eval/ name) at the run's last two evaluation steps."""
+    by_step = {c["step"]: c[key] for c in entry.get("curve", []) if c["step"] > 0 and key in c}
+    last = sorted(by_step)[-2:]
+    return float(np.mean([by_step[s] for s in last])) if len(last) == 2 else math.nan
+
+
 def _value(entry: dict, key: str) -> float:
+    if key == LAST_TWO:
+        return _last_two_evaluations(entry, "eval/snippet_ate")
     return entry["depth"].get(key, entry["pose"].get(key, math.nan))
+
+
+def failures(entries: list[dict]) -> int:
+    """Runs of a row whose RPE translation ended above FAILED_RPE_TRANS."""
+    return sum(1 for e in entries if e["pose"].get("rpe_trans", math.nan) > FAILED_RPE_TRANS)
 
 
 class Summary(NamedTuple):
@@ -196,7 +218,7 @@ def summarize(results: list[dict], rows: Sequence[str], world: str, steps: int) 
         if not entries:
             continue
         table[name] = {}
-        for key in (*DEPTH_KEYS, *POSE_KEYS):
+        for key in (*DEPTH_KEYS, *POSE_KEYS, *DERIVED_KEYS):
             by_seed = {e["seed"]: _value(e, key) for e in entries}
             by_seed = {seed: v for seed, v in sorted(by_seed.items()) if not math.isnan(v)}
             values = list(by_seed.values())
@@ -212,49 +234,87 @@ def paired_differences(table: dict, a: str, b: str, key: str) -> list[float]:
     return [second[s] - first[s] for s in sorted(set(first) & set(second))]
 
 
+class Paired(NamedTuple):
+    """Row b against row a on one metric, paired by seed (a seed gives both rows the same data
+    order and the same initial networks)."""
+
+    mean: float  # of b - a
+    se: float  # standard error of that mean
+    t: float
+    t_critical: float  # two-sided 95 % for n - 1 degrees of freedom
+    better: int  # seeds where b is better than a
+    n: int
+    detectable: float  # the paired difference this n and spread find with 80 % power
+
+    @property
+    def significant(self) -> bool:
+        return math.isfinite(self.t) and abs(self.t) > self.t_critical
+
+
+def t_quantile(probability: float, dof: int) -> float:
+    from scipy.stats import t
+
+    return float(t.ppf(probability, dof))
+
+
+def paired_comparison(table: dict, a: str, b: str, key: str) -> Paired | None:
+    """b - a over the shared seeds, or None with fewer than two."""
+    diffs = paired_differences(table, a, b, key)
+    n = len(diffs)
+    if n < 2:
+        return None
+    mean = float(np.mean(diffs))
+    se = float(np.std(diffs, ddof=1) / math.sqrt(n))
+    t = mean / se if se > 0 else math.copysign(math.inf, mean) if mean else 0.0
+    critical = t_quantile(0.975, n - 1)
+    sign = 1.0 if key in HIGHER_IS_BETTER else -1.0
+    better = sum(1 for d in diffs if sign * d > 0)
+    return Paired(mean, se, t, critical, better, n, (critical + t_quantile(0.8, n - 1)) * se)
+
+
 def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baselines: dict | None = None,
-             compare: Sequence[tuple[str, str]] = ()) -> str:
+             compare: Sequence[tuple[str, str]] = (), failed: dict[str, int] | None = None) -> str:
     keys = HEADLINE[world]
-    lines = [f"### world `{world}`, {steps} steps (mean +- std over seeds)", "",
-             "| row | seeds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
+    lines = [f"### world `{world}`, {steps} steps: mean +- std [median] over seeds", "",
+             f"`{LAST_TWO}`: the 5-frame ATE averaged over the last two held-out evaluations. Failures: "
+             f"runs whose RPE translation ends above {FAILED_RPE_TRANS} m.", "",
+             "| row | seeds | failures | " + " | ".join(keys) + " |", "|---" * (len(keys) + 3) + "|"]
     for name, metrics in table.items():
         n = max(m[2] for m in metrics.values())
         cells = []
         for key in keys:
             if key in metrics:
-                mean, std = metrics[key].mean, metrics[key].std
-                cells.append(f"{mean:.4f} +- {std:.4f}" if not math.isnan(std) else f"{mean:.4f}")
+                mean, std, values = metrics[key].mean, metrics[key].std, metrics[key].values
+                spread = f" +- {std:.4f}" if not math.isnan(std) else ""
+                cells.append(f"{mean:.4f}{spread} [{np.median(values):.4f}]")
             else:
                 cells.append("-")
-        lines.append(f"| `{name}` | {n} | " + " | ".join(cells) + " |")
+        count = (failed or {}).get(name)
+        lines.append(f"| `{name}` | {n} | {'-' if count is None else count} | " + " | ".join(cells) + " |")
     for name, pose in (baselines or {}).items():
-        lines.append(f"| baseline: {name} | - | " + " | ".join(
+        lines.append(f"| baseline: {name} | - | - | " + " | ".join(
             f"{pose[k]:.4f}" if k in pose else "-" for k in keys) + " |")
     pairs = [(a, b) for a, b in compare if a in table and b in table]
     if pairs:
-        lines += ["", "Differences (second minus first), with the standard error of the difference of two means",
-                  "(SE) and that of the seed-by-seed differences (paired: a seed gives both rows the same",
-                  "data order and the same initial DepthNet); **bold** where it exceeds two of either:", "",
+        lines += ["", "Paired by seed (second minus first): mean +- its standard error, t, and the seeds where",
+                  "the second row is better; **bold** where |t| exceeds the two-sided 95 % value for n - 1",
+                  "degrees of freedom (2.78 at n = 5, 4.30 at n = 3). Below each step, the smallest paired",
+                  "difference that table finds with 80 % power (\"none larger than this\" when not bold):", "",
                   "| step | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
         for a, b in pairs:
-            cells = []
+            cells, detectable = [], []
             for key in keys:
-                if key not in table[a] or key not in table[b]:
+                result = paired_comparison(table, a, b, key) if key in table[a] and key in table[b] else None
+                if result is None:
                     cells.append("-")
+                    detectable.append("-")
                     continue
-                (ma, sa, na), (mb, sb, nb) = table[a][key][:3], table[b][key][:3]
-                se = math.sqrt((sa**2 / na if na > 1 else 0) + (sb**2 / nb if nb > 1 else 0))
-                paired = paired_differences(table, a, b, key)
-                paired_se = float(np.std(paired, ddof=1) / math.sqrt(len(paired))) if len(paired) > 1 else math.nan
-                exceeds = (se > 0 and abs(mb - ma) > 2 * se) or (
-                    paired_se > 0 and abs(float(np.mean(paired))) > 2 * paired_se)
-                if table[a][key].seeds == table[b][key].seeds:
-                    cell = f"{mb - ma:+.4f} (SE {se:.4f}; paired {paired_se:.4f})"
-                else:  # the rows have different seeds: the paired mean is over the shared ones
-                    cell = (f"{mb - ma:+.4f} (SE {se:.4f}; paired over {len(paired)} seeds "
-                            f"{float(np.mean(paired)):+.4f}, SE {paired_se:.4f})")
-                cells.append(f"**{cell}**" if exceeds else cell)
+                cell = (f"{result.mean:+.4f} +- {result.se:.4f} (t {result.t:+.2f}, "
+                        f"{result.better}/{result.n} better)")
+                cells.append(f"**{cell}**" if result.significant else cell)
+                detectable.append(f"{result.detectable:.4f}")
             lines.append(f"| `{a}` -> `{b}` | " + " | ".join(cells) + " |")
+            lines.append("| (detectable) | " + " | ".join(detectable) + " |")
     lines += ["", "Rows:", ""] + [f"- `{name}`: {rows[name].description} (`{' '.join(rows[name].overrides) or 'base'}`)"
                                   for name in table if name in rows]
     return "\n".join(lines) + "\n"
@@ -357,7 +417,8 @@ def write_report(out: Path, results: list[dict], rows: dict[str, Row], world: st
         return
     table = summarize(results, names, world, steps)
     baselines = kitti06_baselines(out) if world == "kitti06" else None
-    text = markdown(table, world, steps, rows, baselines, compare)
+    failed = {n: failures(_entries(results, n, world, steps)) for n in names}
+    text = markdown(table, world, steps, rows, baselines, compare, failed)
     for key in ("abs_rel", "rpe_trans") if world == "synthetic" else ("rpe_trans", "rpe_rot"):
         curve = curve_markdown(results, names, world, steps, key)
         text += "\n" + curve if curve else ""

@@ -3,25 +3,45 @@
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import os
 import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-import jax
-import pytest
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_compilation_cache_dir() -> Path:
+    """The compilation cache of this checkout's tests on this machine (outside the repository)."""
+    from hrjax.compilation_cache import machine_tag
+
+    checkout = hashlib.sha256(str(REPO_ROOT).encode()).hexdigest()[:10]
+    return Path(tempfile.gettempdir()) / f"hrjax-tests-{checkout}" / machine_tag()
+
 
 # Compile time dominates this suite on CPU; what the tests check does not depend on XLA's
-# optimisation passes. HRJAX_TEST_OPTIMIZED=1 runs the suite with them.
+# optimisation passes. HRJAX_TEST_OPTIMIZED=1 runs the suite with them. Set before JAX is
+# imported, so that the processes the tests start compile alike.
 if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
-    jax.config.update("jax_disable_most_optimizations", True)
-
-# The CLI turns on JAX's persistent compilation cache; tests that call it (in this process or
-# in subprocesses, which inherit this) must not fill the user's cache or load each other's
-# programs. tests/test_compilation_cache.py turns it on in a temporary folder.
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+# One persistent compilation cache for the tests, the pytest-xdist workers and every process
+# they start (which inherit the variable): a program the integration tier's trainers, resumes
+# and fault-injection lives share is compiled once. JAX keys an entry on the program, its
+# compile options and the versions, so a changed program compiles again; a user's own cache
+# is never touched (HRJAX_COMPILATION_CACHE=0: the commands leave JAX's setting as it is).
+# tests/test_compilation_cache.py runs its processes without it, in folders of their own.
+# Delete the folder to start cold; it holds a few MB per program.
+os.environ["JAX_COMPILATION_CACHE_DIR"] = str(test_compilation_cache_dir())
 os.environ["HRJAX_COMPILATION_CACHE"] = "0"
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
+    jax.config.update("jax_disable_most_optimizations", True)
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 
 def shared_folder(tmp_path_factory, name: str, build: Callable[[Path], None]) -> Path:

@@ -8,6 +8,7 @@ compilation cache, so only the first compiles). benchmarks/soak_kills.py is the 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -29,8 +30,10 @@ EVERY = 3
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("compiled")
+def cache():
+    """The test run's compilation cache (tests/conftest.py): the lives load the program that the
+    first of them, or another module's cpu_test trainer, compiled."""
+    return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ the real KITTI frames and its baselines reproduce the numbers quoted for them.""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -30,7 +31,8 @@ def test_every_row_builds_a_valid_config(module, base, tmp_path):
 
 def test_ablation_rows_are_the_issue_s_table():
     assert list(ablation.ROWS) == ["single_posenet", "all_depth_all_pose", "stop_depth", "augmentation",
-                                   "three_posenets", "augmentation_absolute", "paper_order"]
+                                   "three_posenets", "augmentation_absolute", "paper_order",
+                                   "official_augmentation", "official_augmentation_6dof", "equilibrium_weights"]
     base = "cpu_ablation"
     cfg = {n: load_config(base, r.overrides) for n, r in ablation.ROWS.items()}
     assert cfg["single_posenet"].model.num_pose_nets == 1 and not cfg["single_posenet"].augment.enabled
@@ -38,6 +40,25 @@ def test_ablation_rows_are_the_issue_s_table():
     assert cfg["augmentation"].augment.enabled and cfg["three_posenets"].model.num_pose_nets == 3
     assert cfg["augmentation_absolute"].augment.translation_units == "absolute"
     assert cfg["paper_order"].loss.compose_order == "paper"
+    # The augmentation study: the official recipe differs from the default row in every piece
+    # of the official code and in nothing else but rotation-only; its 6-DoF twin only in that.
+    default, official = cfg["augmentation"], cfg["official_augmentation"]
+    assert (official.augment.sharpen_depth, official.augment.collision_mask, official.augment.dilation_4x4,
+            official.augment.padding, official.augment.inverse_chain, official.augment.inverse_label,
+            official.augment.translation, official.augment.probability, official.augment.start_fraction) == (
+        True, True, True, "gauss", True, "negated", False, 0.5, 0.0)
+    assert (official.loss.augment_translation_distance, official.loss.augment_rotation_distance,
+            official.loss.augment_weight, official.model.w_t_init, official.model.w_q_init) == (
+        "component_mean", "euler", 1.0, 0.0, -2.5)
+    assert official.data == default.data and official.optim == default.optim and official.train == default.train
+    assert dataclasses.replace(official.loss, augment_translation_distance="norm", augment_rotation_distance="quaternion",
+                               augment_weight=default.loss.augment_weight) == default.loss
+    six = cfg["official_augmentation_6dof"]
+    assert six.augment == dataclasses.replace(official.augment, translation=True) and six.loss == official.loss
+    equilibrium = cfg["equilibrium_weights"]
+    assert (equilibrium.model.w_t_init, equilibrium.model.w_q_init) == (-4.0, -5.0)
+    assert dataclasses.replace(equilibrium.model, w_t_init=0.0, w_q_init=-3.0) == default.model
+    assert equilibrium.augment == default.augment and equilibrium.loss == default.loss
 
 
 @pytest.mark.integration  # two tiny training runs
@@ -91,24 +112,46 @@ def test_curve_markdown_takes_median_and_range_over_seeds_once_per_step():
     assert study.curve_markdown(results, ["c"], "synthetic", 20, "rpe_trans") == ""
 
 
-def test_markdown_step_differences_unpaired_and_paired_by_seed():
+def test_markdown_compares_rows_paired_by_seed_against_the_t_distribution():
     def entry(row, seed, abs_rel):
         return {"row": row, "seed": seed, "world": "synthetic", "steps": 20,
                 "depth": {"abs_rel": abs_rel}, "pose": {}}
 
     results = [entry("a", 0, 0.10), entry("a", 1, 0.20), entry("a", 2, 0.30),
                entry("b", 0, 0.11), entry("b", 1, 0.21), entry("b", 2, 0.32),
-               entry("c", 0, 0.50), entry("c", 1, 0.70)]
-    table = study.summarize(results, ["a", "b", "c"], "synthetic", 20)
-    rows = {n: study.Row(n, (), n) for n in "abc"}
-    text = study.markdown(table, "synthetic", 20, rows, compare=[("a", "b"), ("a", "c")])
-    cells = {line.split(" | ")[0]: line.split(" | ")[1] for line in text.splitlines() if "` -> `" in line}
-    # a -> b: +0.0133 in the mean, unpaired SE sqrt((0.1^2 + 0.105^2) / 3) = 0.0837 (nothing near
-    # two of it), paired differences 0.01, 0.01, 0.02: SE 0.0033, and 0.0133 exceeds two of that.
-    assert cells["| `a` -> `b`"] == "**+0.0133 (SE 0.0837; paired 0.0033)**"
-    # a -> c over different seeds: the mean difference is of all seeds (0.6 - 0.2), the paired one
-    # of the shared seeds 0 and 1 (0.4, 0.5: +0.45, SE 0.05), and named as such.
-    assert cells["| `a` -> `c`"] == "**+0.4000 (SE 0.1155; paired over 2 seeds +0.4500, SE 0.0500)**"
+               entry("c", 0, 0.50), entry("c", 1, 0.70),
+               entry("d", 0, 0.05), entry("d", 1, 0.151), entry("d", 2, 0.249)]
+    table = study.summarize(results, list("abcd"), "synthetic", 20)
+    rows = {n: study.Row(n, (), n) for n in "abcd"}
+    text = study.markdown(table, "synthetic", 20, rows, compare=[("a", "b"), ("a", "c"), ("a", "d")])
+    lines = text.splitlines()
+    cells = {line.split(" | ")[0]: (line.split(" | ")[1], lines[i + 1].split(" | ")[1])
+             for i, line in enumerate(lines) if "` -> `" in line}
+    # a -> b: differences 0.01, 0.01, 0.02: mean 0.0133, SE 0.0033, t = 4.00 below t(0.975, 2) =
+    # 4.303, so not bold (two standard errors would have called it); b is worse on every seed.
+    # Detectable with 80 % power: (4.303 + t(0.8, 2) = 1.061) x 0.0033 = 0.0179.
+    assert cells["| `a` -> `b`"] == ("+0.0133 +- 0.0033 (t +4.00, 0/3 better)", "0.0179")
+    # a -> c over the shared seeds 0 and 1 only: +0.45 +- 0.05, t = 9.0 < t(0.975, 1) = 12.71.
+    assert cells["| `a` -> `c`"][0] == "+0.4500 +- 0.0500 (t +9.00, 0/2 better)"
+    # a -> d: -0.050, -0.049, -0.051: t = -86.6, better (lower abs_rel) on all three seeds.
+    assert cells["| `a` -> `d`"][0] == "**-0.0500 +- 0.0006 (t -86.60, 3/3 better)**"
+    a_row = next(line for line in lines if line.startswith("| `a` |"))
+    assert "0.2000 +- 0.1000 [0.2000]" in a_row  # mean +- std [median]
+
+
+def test_headline_pose_metric_averages_the_last_two_evaluations_and_failures_are_counted():
+    def entry(seed, snippet_ates, rpe_trans):
+        curve = [{"step": 0, "eval/snippet_ate": 9.0}]
+        curve += [{"step": 250 * (i + 1), "eval/snippet_ate": v} for i, v in enumerate(snippet_ates)]
+        return {"row": "a", "seed": seed, "world": "synthetic", "steps": 1000, "curve": curve,
+                "depth": {}, "pose": {"rpe_trans": rpe_trans, "ate_5frame": snippet_ates[-1]}}
+
+    results = [entry(0, [0.4, 0.3, 0.2, 0.1], 0.2), entry(1, [0.4, 0.3, 0.6, 0.8], 0.7)]
+    table = study.summarize(results, ["a"], "synthetic", 1000)
+    assert table["a"][study.LAST_TWO].values == pytest.approx([0.15, 0.7])  # steps 750 and 1000
+    assert table["a"]["ate_5frame"].values == pytest.approx([0.1, 0.8])
+    assert study.failures(results) == 1  # RPE translation above 0.5 m
+    assert study.failures(results[:1]) == 0
 
 
 def test_kitti06_world_and_its_baselines(kitti_samples, tmp_path, monkeypatch):

@@ -40,18 +40,16 @@ def command(workdir: Path, world: Path, *, steps: int = STEPS, devices: int = 1,
             "--set", f"data.root={world}", "train.batch_size=4", *overrides]
 
 
-def environment(compiled: Path, **extra: str) -> dict:
+def environment(**extra: str) -> dict:
+    # The test run's compilation cache and unoptimised compiles come with os.environ
+    # (tests/conftest.py): a resume on two devices loads the program the two-device run compiled.
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    # Compile time dominates these runs; the numerics checked here do not depend on it. The
-    # processes share a compilation cache of their own: a resume on two devices loads the program
-    # the two-device run compiled.
-    env.update(JAX_PLATFORMS="cpu", JAX_DISABLE_MOST_OPTIMIZATIONS="1", HRJAX_COMPILATION_CACHE="1",
-               JAX_COMPILATION_CACHE_DIR=str(compiled), **extra)
+    env.update(JAX_PLATFORMS="cpu", **extra)
     return env
 
 
-def start(cmd: list[str], compiled: Path, **env: str) -> subprocess.Popen:
-    return subprocess.Popen(cmd, cwd=REPO, env=environment(compiled, **env), stdout=subprocess.PIPE,
+def start(cmd: list[str], **env: str) -> subprocess.Popen:
+    return subprocess.Popen(cmd, cwd=REPO, env=environment(**env), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 
@@ -69,8 +67,8 @@ def finish(processes: dict[str, subprocess.Popen]) -> dict[str, subprocess.Compl
     return done
 
 
-def run(cmd: list[str], compiled: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, cwd=REPO, env=environment(compiled), capture_output=True, text=True, timeout=900)
+def run(cmd: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=REPO, env=environment(), capture_output=True, text=True, timeout=900)
 
 
 def metrics(workdir: Path) -> list[dict]:
@@ -84,21 +82,15 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def compiled(tmp_path_factory) -> Path:
-    """The compilation cache of this module's processes."""
-    return tmp_path_factory.mktemp("compiled")
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory, synthetic_world, compiled):
+def runs(tmp_path_factory, synthetic_world):
     """Four processes at once: one device (with the progress bar), two devices, and two hosts
     with two devices each. {name: (work directory, CompletedProcess)}."""
     base = tmp_path_factory.mktemp("processes")
     coordinator = f"127.0.0.1:{free_port()}"
     processes = {
-        "one": start(command(base / "one", synthetic_world, progress=True), compiled),
-        "two": start(command(base / "two", synthetic_world, devices=2), compiled),
-        **{f"host{i}": start(command(base / "hosts", synthetic_world, devices=2), compiled,
+        "one": start(command(base / "one", synthetic_world, progress=True)),
+        "two": start(command(base / "two", synthetic_world, devices=2)),
+        **{f"host{i}": start(command(base / "hosts", synthetic_world, devices=2),
                              JAX_COORDINATOR_ADDRESS=coordinator,
                              JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i)) for i in range(2)},
     }
@@ -140,27 +132,26 @@ def test_two_devices_and_two_hosts_train_like_one_device(runs, name):
     assert sorted(p.name for p in (runs[name][0] / "checkpoints").iterdir()) == ["2"]
 
 
-def test_the_hosts_checkpoint_resumes_in_one_process(runs, tmp_path, synthetic_world, compiled):
+def test_the_hosts_checkpoint_resumes_in_one_process(runs, tmp_path, synthetic_world):
     workdir = tmp_path / "hosts"
     shutil.copytree(runs["host0"][0], workdir)
-    resumed = run(command(workdir, synthetic_world, steps=3, devices=2), compiled)
+    resumed = run(command(workdir, synthetic_world, steps=3, devices=2))
     assert resumed.returncode == 0, resumed.stderr[-4000:]
     assert "resuming from step 2" in resumed.stderr
     assert [m["step"] for m in metrics(workdir)] == [1, 2, 3]
 
 
-def test_resuming_a_finished_run_trains_nothing_and_a_mismatched_model_is_refused(runs, tmp_path, synthetic_world,
-                                                                                 compiled):
+def test_resuming_a_finished_run_trains_nothing_and_a_mismatched_model_is_refused(runs, tmp_path, synthetic_world):
     workdir = tmp_path / "one"
     shutil.copytree(runs["one"][0], workdir)
     last_line = runs["one"][1].stdout.strip().splitlines()[-1]
-    again = run(command(workdir, synthetic_world), compiled)
+    again = run(command(workdir, synthetic_world))
     assert again.returncode == 0, again.stderr[-4000:]
     assert "resuming from step 2" in again.stderr
     assert again.stdout.strip().splitlines()[-1] == last_line
     assert len(metrics(workdir)) == 2
 
-    other = run(command(workdir, synthetic_world, steps=4, overrides=("model.num_pose_nets=1",)), compiled)
+    other = run(command(workdir, synthetic_world, steps=4, overrides=("model.num_pose_nets=1",)))
     assert other.returncode == 2
     err = other.stderr.strip().splitlines()[-1]
     assert err.startswith("hrjax train: error: work directory ")

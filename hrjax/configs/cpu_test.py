@@ -1,7 +1,7 @@
 """The test suite's run: the smallest networks, image, scales and world that still take every
 code path of the full method (M = 2, stop_D, 6-DoF augmentation, two scales, a held-out drive)."""
 
-from hrjax.config import AugmentConfig, Config, DataConfig, LossConfig, ModelConfig, TrainConfig
+from hrjax.config import AugmentConfig, Config, DataConfig, LossConfig, ModelConfig, OptimConfig, TrainConfig
 
 
 def get_config():
@@ -15,5 +15,7 @@ def get_config():
         augment=AugmentConfig(enabled=True),
         data=DataConfig(dataset="synthetic", height=32, width=64, synthetic_sequences=1,
                         synthetic_frames=6, eval_frames=6),
+        # The demo's rate: `hrjax demo` and `hrjax train` of this config compile one program.
+        optim=OptimConfig(learning_rate=5e-4),
         train=TrainConfig(batch_size=2, num_steps=2, log_every=1, checkpoint_every=2),
     )
