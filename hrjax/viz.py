@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from hrjax.workdir import read_metrics_file as read_metrics  # noqa: F401 -- its old path
 
 
 def _figure(width: float, height: float):
@@ -86,17 +87,6 @@ def plot_trajectories(path: str | Path, trajectories: Mapping[str, np.ndarray], 
     ax.legend(fontsize=8)
     ax.set_title(title or "trajectories from above")
     fig.savefig(str(path), dpi=110)
-
-
-def read_metrics(path: str | Path) -> list[dict]:
-    """The lines of a metrics.jsonl file (broken trailing lines of a crashed run are skipped)."""
-    rows = []
-    for line in Path(path).read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return rows
 
 
 def plot_loss_curve(path: str | Path, rows: Sequence[dict], keys: Sequence[str] = ("loss",)) -> None:

@@ -28,12 +28,18 @@ from pathlib import Path
 import numpy as np
 
 from hrjax.errors import HrjaxError
+from hrjax.eval.demo_report import (  # noqa: F401 -- DEPTH_KEYS, POSE_KEYS, MODELS: their old paths
+    DEPTH_KEYS,
+    MODELS,
+    POSE_KEYS,
+    improvement,
+    markdown_report,
+    print_summary,
+)
 
+# The imports of JAX and what uses it are inside the functions: ``hrjax demo --help`` stays fast.
 
 DEFAULT_STEPS = 1_000_000  # the time budget stops training long before this
-DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-POSE_KEYS = ("ate", "rpe_trans", "rpe_rot", "snippet_ate", "t_rel", "r_rel")
-MODELS = ("untrained", "trained", "baseline")
 # Applied before the user's --set: a few hundred CPU steps learn visibly faster at 5e-4 than at
 # the paper's 1e-4 (which is meant for 200k steps).
 DEMO_OVERRIDES = ("optim.learning_rate=5e-4",)
@@ -93,97 +99,6 @@ def train_for(config, workdir: Path, seconds: float, progress: bool) -> int:
     return train(config, workdir, progress=progress, max_seconds=seconds, manage_host_memory=True).step
 
 
-def _fmt(value) -> str:
-    if value is None or (isinstance(value, float) and not np.isfinite(value)):
-        return "-"
-    return f"{value:.4f}" if abs(value) < 100 else f"{value:.1f}"
-
-
-def improvement(report: dict) -> dict:
-    """Relative abs_rel reduction of the trained model against the untrained one and the baseline."""
-    depth = report["depth"]
-    trained = depth["trained"]["abs_rel"]
-    return {
-        "abs_rel_vs_untrained": 1.0 - trained / depth["untrained"]["abs_rel"],
-        "abs_rel_vs_baseline": 1.0 - trained / depth["baseline"]["abs_rel"],
-        "trained_beats_untrained": trained < depth["untrained"]["abs_rel"],
-        "trained_beats_baseline": trained < depth["baseline"]["abs_rel"],
-    }
-
-
-def markdown_report(report: dict) -> str:
-    meta = report["run"]
-    lines = [
-        "# hrjax demo",
-        "",
-        f"Config `{meta['config']}` ({meta['height']}x{meta['width']}, width x{meta['model_width']}, "
-        f"M = {meta['num_pose_nets']} PoseNets, augmentation {'on' if meta['augment'] else 'off'}); "
-        f"{meta['steps']} training steps in {meta['train_seconds'] / 60:.1f} min on "
-        f"{meta['train_sequences']} synthetic drives of {meta['train_frames']} frames. Evaluated on a held-out drive "
-        f"of {meta['test_frames']} frames ({meta['test_path_length']:.1f} m) from another world seed.",
-        "",
-        "## Depth (Garg crop, per-image median scaling, depth < 80, exact ground truth)",
-        "",
-        "| model | " + " | ".join(DEPTH_KEYS) + " |",
-        "|---" * (len(DEPTH_KEYS) + 1) + "|",
-    ]
-    labels = {"untrained": "untrained (initial weights)", "trained": "trained",
-              "baseline": "baseline (constant depth / zero motion)"}
-    for name in MODELS:
-        row = report["depth"][name]
-        lines.append(f"| {labels[name]} | " + " | ".join(_fmt(row.get(k)) for k in DEPTH_KEYS) + " |")
-    pose_keys = [k for k in POSE_KEYS if any(k in report["pose"][m] for m in MODELS)]
-    lines += [
-        "",
-        f"## Pose (trajectory chained from consecutive frames; ATE after {report['pose']['trained']['align']} "
-        "alignment, metres; RPE per frame, m / deg; 5-frame snippet ATE, m)",
-        "",
-        "| model | " + " | ".join(pose_keys) + " |",
-        "|---" * (len(pose_keys) + 1) + "|",
-    ]
-    for name in MODELS:
-        row = report["pose"][name]
-        lines.append(f"| {labels[name]} | " + " | ".join(_fmt(row.get(k)) for k in pose_keys) + " |")
-    gain = report["summary"]
-    verdict = "beats" if gain["trained_beats_untrained"] and gain["trained_beats_baseline"] else "does NOT beat"
-    lines += [
-        "",
-        f"The trained model {verdict} the untrained model and the constant-depth baseline on depth: abs_rel "
-        f"{_fmt(report['depth']['trained']['abs_rel'])} vs {_fmt(report['depth']['untrained']['abs_rel'])} "
-        f"(untrained, {100 * gain['abs_rel_vs_untrained']:+.1f}% lower) and "
-        f"{_fmt(report['depth']['baseline']['abs_rel'])} (baseline, {100 * gain['abs_rel_vs_baseline']:+.1f}% lower).",
-        "",
-        *_evaluation_lines(report),
-        "Monocular depth and translation are up to scale: depth is median-scaled per image, trajectories "
-        "are aligned with a similarity. The zero-motion baseline's aligned ATE is the spread of the true positions.",
-        "",
-        "![depth](depth.png)",
-        "",
-        "![trajectories](trajectory.png)",
-        "",
-        "![loss](loss.png)",
-        "",
-        "![held-out evaluation during training](eval.png)",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def _evaluation_lines(report: dict) -> list[str]:
-    """The best and the last held-out evaluation during training (a collapse shows as best << last)."""
-    evaluations = report.get("evaluations") or []
-    if not evaluations:
-        return []
-    best, last = report["best"], evaluations[-1]
-
-    def line(name, r):
-        return (f"{name}: step {r['step']}, abs_rel {_fmt(r['eval/abs_rel'])}, a1 {_fmt(r.get('eval/a1'))}, "
-                f"RPE {_fmt(r.get('eval/rpe_trans'))} m / {_fmt(r.get('eval/rpe_rot'))} deg")
-
-    return [f"Held-out evaluation during training ({len(evaluations)} evaluations): "
-            f"{line('best', best)}; {line('last', last)}.", ""]
-
-
 def _sample_indices(n: int, count: int = 4) -> list[int]:
     return sorted(set(np.linspace(0, n - 1, min(count, n)).round().astype(int).tolist()))
 
@@ -208,16 +123,18 @@ def _run_in(workdir: Path, config, args: argparse.Namespace) -> int:
     started = time.perf_counter()
 
     from hrjax import viz
-    from hrjax.eval.heldout import TEST_SEED_OFFSET, depth_scores, heldout_set
+    from hrjax.data.synthetic.worlds import TEST_SEED_OFFSET, ensure_training_world
+    from hrjax.eval.heldout import depth_scores, heldout_set
     from hrjax.eval.odometry import identity_trajectory, trajectory_metrics
-    from hrjax.inference import fresh_predictor, load_predictor
-    from hrjax.train.loop import METRICS_FILE, ensure_synthetic
+    from hrjax.inference import load_predictor
+    from hrjax.predictor import fresh_predictor
+    from hrjax.workdir import read_metrics
 
     print(f"[1/4] rendering the synthetic world into {workdir} "
           f"({config.data.synthetic_sequences} training drives x {config.data.synthetic_frames} frames, "
           f"1 test drive x {args.test_frames}, {config.data.width}x{config.data.height})", flush=True)
     workdir.mkdir(parents=True, exist_ok=True)
-    ensure_synthetic(config, workdir)
+    ensure_training_world(config, workdir)
     drive = heldout_set(config, workdir)  # DIR/synthetic_test, also scored during training
 
     print("[2/4] evaluating the untrained model and the baselines", flush=True)
@@ -241,8 +158,7 @@ def _run_in(workdir: Path, config, args: argparse.Namespace) -> int:
     predictor.use_weights(load_predictor(workdir, config=config))  # reuses the compiled functions
     steps = predictor.step if steps < 0 else steps
     trained_depth, trained_pose, trained_depths, trained_traj = evaluate_model(predictor, drive)
-    metrics_path = workdir / METRICS_FILE
-    rows = viz.read_metrics(metrics_path) if metrics_path.exists() else []
+    rows = read_metrics(workdir)
     evaluations = [r for r in rows if "eval/abs_rel" in r]
 
     report = {
@@ -292,7 +208,7 @@ def _run_in(workdir: Path, config, args: argparse.Namespace) -> int:
     (workdir / "report.md").write_text(markdown_report(report))
     if args.json:
         Path(args.json).write_text(text)
-    _print_summary(report)
+    print_summary(report)
     print(f"report: {workdir / 'report.md'} ({time.perf_counter() - started:.0f} s in all)")
     return 0
 
@@ -302,18 +218,3 @@ def _similarity_aligned(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     from hrjax.eval.odometry import align_prediction
 
     return align_prediction(np.linalg.inv(gt[0]) @ gt, np.linalg.inv(pred[0]) @ pred, "7dof")
-
-
-def _print_summary(report: dict) -> None:
-    print("  depth      " + " ".join(f"{k:>9}" for k in DEPTH_KEYS))
-    for name in MODELS:
-        print(f"  {name:<10} " + " ".join(f"{_fmt(report['depth'][name][k]):>9}" for k in DEPTH_KEYS))
-    keys = [k for k in ("ate", "rpe_trans", "rpe_rot", "snippet_ate") if k in report["pose"]["trained"]]
-    print("  pose       " + " ".join(f"{k:>11}" for k in keys))
-    for name in MODELS:
-        print(f"  {name:<10} " + " ".join(f"{_fmt(report['pose'][name].get(k)):>11}" for k in keys))
-    for text in _evaluation_lines(report)[:1]:
-        print("  " + text)
-    gain = report["summary"]
-    print(f"  trained abs_rel is {100 * gain['abs_rel_vs_untrained']:.1f}% below the untrained model's and "
-          f"{100 * gain['abs_rel_vs_baseline']:.1f}% below the constant-depth baseline's")

@@ -10,17 +10,14 @@ from __future__ import annotations
 from dataclasses import fields, replace
 from pathlib import Path
 
-from hrjax.config import DATASETS, DataConfig
+from hrjax.config import DATASETS, Config, DataConfig
 from hrjax.data.folder import FolderPairs, folder_frames
 from hrjax.data.kitti_odom import KittiOdometryPairs, odometry_frames, read_depth, read_poses
 from hrjax.data.kitti_raw import KittiRawPairs, raw_split_frames, read_split
 from hrjax.data.sources import FrameReader, PairSource
+from hrjax.data.synthetic.worlds import ensure_training_world
 from hrjax.errors import HrjaxError
-
-
-def synthetic_root(data: DataConfig, workdir) -> Path:
-    """Where a run's synthetic world is rendered: ``data.root``, else ``<workdir>/synthetic``."""
-    return Path(data.root) if data.root else Path(workdir) / "synthetic"
+from hrjax.workdir import synthetic_root  # noqa: F401 -- its old path
 
 
 def make_pair_source(config: DataConfig | None = None, /, **kwargs) -> PairSource:
@@ -40,8 +37,6 @@ def make_pair_source(config: DataConfig | None = None, /, **kwargs) -> PairSourc
     if not config.root:
         raise HrjaxError(f"data.root is empty (dataset {config.dataset!r})")
     if config.dataset in ("kitti_odom", "synthetic"):
-        from pathlib import Path
-
         if config.dataset == "synthetic" and not (Path(config.root) / "sequences").is_dir():
             raise HrjaxError(
                 f"no synthetic dataset at {config.root} (write one with: hrjax make-synthetic --out {config.root})"
@@ -55,6 +50,21 @@ def make_pair_source(config: DataConfig | None = None, /, **kwargs) -> PairSourc
     if config.dataset == "folder":
         return FolderPairs(config.root, config.intrinsics_file, config.height, config.width)
     raise HrjaxError(f"unknown dataset {config.dataset!r} (expected one of {', '.join(DATASETS)})")
+
+
+def build_source(config: Config, workdir: str | Path) -> PairSource:
+    """The pair source of a run's ``config.data`` (rendering its synthetic world when needed)."""
+    data = config.data
+    root = ensure_training_world(config, workdir) if data.dataset == "synthetic" else Path(data.root)
+    return make_pair_source(
+        dataset=data.dataset,
+        root=str(root),
+        split_file=data.split_file or None,
+        sequences=tuple(data.sequences) or None,
+        height=data.height,
+        width=data.width,
+        intrinsics_file=data.intrinsics_file or None,
+    )
 
 
 def make_frame_reader(dataset: str, root, height: int, width: int, *, sequence=None, split_file=None,
@@ -82,6 +92,7 @@ __all__ = [
     "KittiOdometryPairs",
     "KittiRawPairs",
     "PairSource",
+    "build_source",
     "folder_frames",
     "make_frame_reader",
     "make_pair_source",

@@ -12,23 +12,30 @@
 ``evaluate(predictor, heldout)`` scores a model on it: depth with the Eigen protocol (per-image
 median scaling, depth capped at 80; predictions resized to the ground truth), poses of the last
 PoseNet level chained into a trajectory (ATE after a 7-DoF alignment, RPE, 5-frame snippet ATE).
+``HeldOutEvaluator`` scores train states on it for ``train.eval_every`` (``make_evaluator``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from hrjax.config import Config
+from hrjax.data import make_frame_reader, read_depth
+from hrjax.data.synthetic.worlds import TEST_SEED_OFFSET, ensure_test_drive
 from hrjax.errors import HrjaxError
+from hrjax.eval.depth import METRIC_NAMES, evaluate_depth_pairs
+from hrjax.eval.depth_io import load_gt_depths
+from hrjax.eval.odometry import TRAJECTORY_KEYS, chain_relative_poses, trajectory_metrics
+from hrjax.predictor import fresh_predictor
+from hrjax.workdir import synthetic_root, synthetic_test_root  # noqa: F401 -- synthetic_test_root's old path
 
-TEST_SEED_OFFSET = 1000  # the synthetic test drive's world seed: data.synthetic_seed + this
-DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-POSE_KEYS = ("ate", "rpe_trans", "rpe_rot", "snippet_ate")
+DEPTH_KEYS = METRIC_NAMES  # the headline numbers of metrics.jsonl (flat_metrics)
+POSE_KEYS = TRAJECTORY_KEYS
+render_synthetic_test_drive = ensure_test_drive  # the old name
 
 
 @dataclasses.dataclass
@@ -43,40 +50,7 @@ class HeldOut:
     poses: np.ndarray | None
 
 
-def synthetic_test_root(training_root: str | Path) -> Path:
-    root = Path(training_root)
-    return root.with_name(root.name + "_test")
-
-
-def render_synthetic_test_drive(config: Config, root: str | Path, num_frames: int) -> Path:
-    """One drive of the world seed ``data.synthetic_seed + TEST_SEED_OFFSET`` at ``root``,
-    rendered once (atomically; re-rendered when its size, length or seed differ)."""
-    from hrjax.data.synthetic import write_dataset
-
-    root = Path(root)
-    wanted = dict(frames=int(num_frames), height=config.data.height, width=config.data.width,
-                  seed=config.data.synthetic_seed + TEST_SEED_OFFSET)
-    meta = root / "synthetic.json"
-    if meta.is_file():
-        have = json.loads(meta.read_text())
-        if all(have.get(k) == v for k, v in wanted.items()):
-            return root
-        shutil.rmtree(root)
-    tmp = root.with_name(f"{root.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    write_dataset(tmp, 1, num_frames, config.data.height, config.data.width, wanted["seed"])
-    try:
-        tmp.rename(root)
-    except OSError:  # another process finished first
-        if not meta.is_file():
-            raise
-        shutil.rmtree(tmp, ignore_errors=True)
-    return root
-
-
 def load_synthetic_drive(root: str | Path, height: int, width: int, sequence: str = "00") -> HeldOut:
-    from hrjax.data import make_frame_reader, read_depth
-
     reader = make_frame_reader("synthetic", root, height, width, sequence=sequence)
     images = np.stack([reader[i] for i in range(len(reader))])
     depths = np.stack([read_depth(root, sequence, i) for i in range(len(reader))])
@@ -91,13 +65,11 @@ def _frames(reader, limit: int) -> tuple[np.ndarray, np.ndarray]:
 
 def heldout_set(config: Config, workdir: str | Path) -> HeldOut | None:
     """The evaluation set of ``config`` (module docstring), or None when its data has none."""
-    from hrjax.data import make_frame_reader, synthetic_root
-
     data = config.data
     limit = int(data.eval_frames)
     if data.dataset == "synthetic":
         root = synthetic_test_root(synthetic_root(data, workdir))
-        root = render_synthetic_test_drive(config, root, limit)
+        root = ensure_test_drive(config, root, limit)
         return load_synthetic_drive(root, data.height, data.width)
     if data.dataset == "kitti_odom" and data.eval_sequence:
         reader = make_frame_reader("kitti_odom", data.root, data.height, data.width,
@@ -109,8 +81,6 @@ def heldout_set(config: Config, workdir: str | Path) -> HeldOut | None:
         return HeldOut(f"KITTI odometry {data.eval_sequence}", images, K, None,
                        np.asarray(reader.poses)[: len(images)])
     if data.dataset == "kitti_raw" and data.eval_split_file:
-        from hrjax.eval.depth_io import load_gt_depths
-
         if not data.eval_gt_depths:
             raise HrjaxError("data.eval_split_file needs data.eval_gt_depths (gt_depths.npz in split order, "
                              "from tools/export_gt_depth.py)")
@@ -128,8 +98,6 @@ def heldout_set(config: Config, workdir: str | Path) -> HeldOut | None:
 
 def depth_scores(gt_depths, pred_depths) -> dict:
     """Eigen-style metrics (Garg crop, median scaling, cap 80) of depth predictions, averaged."""
-    from hrjax.eval.depth import evaluate_depth_pairs
-
     return evaluate_depth_pairs(zip(gt_depths, pred_depths), pred_kind="depth").mean
 
 
@@ -138,8 +106,6 @@ def evaluate(predictor, heldout: HeldOut) -> tuple[dict, np.ndarray | None, np.n
 
     metrics: ``{"depth": {...}, "pose": {...}}`` with whichever the set has ground truth for.
     """
-    from hrjax.eval.odometry import chain_relative_poses, trajectory_metrics
-
     metrics: dict = {}
     depths = trajectory = None
     if heldout.depths is not None:
@@ -162,3 +128,29 @@ def flat_metrics(metrics: dict, prefix: str = "eval/") -> dict[str, float]:
         if key in metrics.get("pose", {}):
             flat[prefix + key] = float(metrics["pose"][key])
     return flat
+
+
+class HeldOutEvaluator:
+    """Scores train states on a run's held-out set in eval mode: ``evaluator(state) -> flat_metrics``."""
+
+    def __init__(self, config: Config, heldout: HeldOut):
+        self.heldout = heldout
+        self.predictor = fresh_predictor(config)  # its weights are replaced at every call
+
+    def __call__(self, state) -> dict[str, float]:
+        self.predictor.set_weights(state.params, state.batch_stats)
+        metrics, _, _ = evaluate(self.predictor, self.heldout)
+        return flat_metrics(metrics)
+
+
+def make_evaluator(config: Config, workdir: str | Path) -> HeldOutEvaluator | None:
+    """The evaluator of ``train.eval_every``, or None (off, or no held-out set: a warning)."""
+    if config.train.eval_every <= 0:
+        return None
+    heldout = heldout_set(config, workdir)
+    if heldout is None:
+        print(f"hrjax train: train.eval_every is set but data.dataset {config.data.dataset!r} has no held-out "
+              "set (kitti_odom: data.eval_sequence; kitti_raw: data.eval_split_file and data.eval_gt_depths); "
+              "training without held-out evaluation", file=sys.stderr)
+        return None
+    return HeldOutEvaluator(config, heldout)

@@ -32,6 +32,10 @@ SEGMENT_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 SEGMENT_STEP = 10
 ALIGN_MODES = ("none", "scale", "scale_7dof", "7dof", "6dof")
 METRIC_KEYS = ("t_rel", "r_rel", "ate", "rpe_trans", "rpe_rot")
+# What trajectory_metrics scores a drive of any length with, and the KITTI segment metrics it
+# adds for drives of 100 m and more.
+TRAJECTORY_KEYS = ("ate", "rpe_trans", "rpe_rot", "snippet_ate")
+KITTI_KEYS = ("t_rel", "r_rel")
 
 
 def _as_poses(poses, name: str) -> np.ndarray:

@@ -1,8 +1,7 @@
 """Orbax checkpoints of the train state in a work directory (all checkpoint code lives here).
 
-Layout of a work directory:
+A checkpoint in a work directory (``hrjax.workdir`` has the whole layout):
 ```
-DIR/config.json              the config of the latest run (hrjax.config.dumps)
 DIR/checkpoints/<step>/state the TrainState as a flat dict {"params.depth_net...": array}
 DIR/checkpoints/<step>/meta  JSON: step, data_position, config, structure {key: [shape, dtype]},
                              code_version {hrjax, git}, unreadable_examples [[index, reason]]
@@ -20,7 +19,6 @@ saves a killed process never finished are removed when a writable Checkpointer o
 from __future__ import annotations
 
 import functools
-import json
 import os
 import re
 import shutil
@@ -34,13 +32,15 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from hrjax.config import Config, dumps, to_dict
+from hrjax import __version__, workdir as workdir_files
+from hrjax.config import Config, to_dict
 from hrjax.errors import HrjaxError
+from hrjax.model_factory import build_model, without_pretrained
+from hrjax.train.state import abstract_train_state, merge_model
+from hrjax.workdir import CHECKPOINT_DIR, CONFIG_FILE, DAMAGED_DIR, write_atomically  # noqa: F401 -- old paths
+from hrjax.workdir import read_config_json as read_workdir_config  # noqa: F401 -- the old name
 
 FORMAT_VERSION = 1
-CONFIG_FILE = "config.json"
-CHECKPOINT_DIR = "checkpoints"
-DAMAGED_DIR = "damaged_checkpoints"
 TMP_MARKER = ".orbax-checkpoint-tmp"  # Orbax names a save in progress <step>.orbax-checkpoint-tmp-<n>
 
 
@@ -48,8 +48,6 @@ TMP_MARKER = ".orbax-checkpoint-tmp"  # Orbax names a save in progress <step>.or
 def code_version() -> dict[str, str | None]:
     """{"hrjax": package version, "git": commit of the source tree or None}: what wrote a
     checkpoint. Asked of git once per process (milliseconds; None without git or a checkout)."""
-    from hrjax import __version__
-
     commit = None
     try:
         result = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
@@ -119,19 +117,10 @@ def structure(tree) -> dict[str, list]:
 
 
 def write_config(workdir: str | Path, config: Config) -> Path:
-    """Writes DIR/config.json (the run's full config) and returns its path."""
-    path = Path(workdir) / CONFIG_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """``hrjax.workdir.write_config`` on process 0 (several hosts share one work directory)."""
     if jax.process_index() == 0:
-        write_atomically(path, dumps(config) + "\n")
-    return path
-
-
-def write_atomically(path: Path, text: str) -> None:
-    """Writes ``text`` to ``path`` so that a reader (or a killed writer) never sees half of it."""
-    partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
-    partial.write_text(text)
-    os.replace(partial, path)
+        return workdir_files.write_config(workdir, config)
+    return Path(workdir) / CONFIG_FILE
 
 
 def _differences(saved: Mapping, current: Mapping, prefix: str) -> list[str]:
@@ -361,16 +350,11 @@ def _one_line(err: BaseException) -> str:
 def load_model(workdir: str | Path, *, step: int | None = None):
     """(model, config, step): the HRModel of a work directory's checkpoint (the newest by
     default), in eval mode, on one device, with the config stored in that checkpoint."""
-    import dataclasses
-
-    from hrjax.config import from_dict
-    from hrjax.train.state import abstract_train_state, build_model, merge_model
-
     checkpointer = Checkpointer(workdir, read_only=True)
     try:
         meta = checkpointer.read_meta(step)
-        config = from_dict(meta["config"])
-        model_config = dataclasses.replace(config.model, pretrained_encoder="")
+        config = workdir_files.config_from_json(meta["config"], checkpointer.directory / str(meta["step"]))
+        model_config = without_pretrained(config.model)
         graphdef, template = abstract_train_state(
             config, model_fn=lambda: build_model(model_config, axis_name=None)
         )
@@ -380,14 +364,3 @@ def load_model(workdir: str | Path, *, step: int | None = None):
     model = merge_model(graphdef, state)
     model.eval()
     return model, config, int(meta["step"])
-
-
-def read_workdir_config(workdir: str | Path) -> dict | None:
-    """The parsed DIR/config.json, or None when the directory has none."""
-    path = Path(workdir) / CONFIG_FILE
-    if not path.exists():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise HrjaxError(f"{path}: not valid JSON ({err})") from err

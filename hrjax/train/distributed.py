@@ -18,7 +18,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from hrjax.config import Config
 from hrjax.errors import HrjaxError
+from hrjax.kernels import host_callback
 from hrjax.train.state import DATA_AXIS
 
 _FORCE_FLAG = "--xla_force_host_platform_device_count"
@@ -94,6 +96,19 @@ def check_batch_split(global_batch_size: int, mesh) -> None:
         raise HrjaxError(
             f"train.batch_size {global_batch_size} does not split over {num_devices} devices "
             "(use a multiple of the device count)"
+        )
+
+
+def check_telea_on_cpu_devices(config: Config, mesh) -> None:
+    """The Telea filler on several CPU devices needs the FFI host callback (jax.pure_callback
+    deadlocks there, ``hrjax.kernels.host_callback``): a clear error instead of a hung step."""
+    cpu_devices = [d for d in mesh.devices.flat if d.platform == "cpu"]
+    uses_telea = config.augment.enabled and config.augment.filler == "telea"
+    if uses_telea and len(cpu_devices) > 1 and not host_callback.ffi_available():
+        raise HrjaxError(
+            f"augment.filler=telea on {len(cpu_devices)} CPU devices needs hrjax's CPU kernels (its host "
+            "callback; jax.pure_callback deadlocks a program on several CPU devices), and they are off or "
+            "failed to build (HRJAX_CPU_KERNELS, a C++ compiler): use --set augment.filler=diffuse, or one device"
         )
 
 

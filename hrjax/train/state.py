@@ -6,7 +6,6 @@ the train step; the state holds only arrays, so it can be jitted, sharded and ch
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
@@ -16,9 +15,8 @@ from flax import nnx, struct
 
 from hrjax.config import Config, ModelConfig, OptimConfig
 from hrjax.errors import HrjaxError
-
-# The mesh axis the train step averages over (gradients, metrics, BatchNorm statistics).
-DATA_AXIS = "data"
+from hrjax.model_factory import DATA_AXIS, build_model, pretrained_path, without_pretrained
+from hrjax.models import load_pretrained_encoders
 
 
 @struct.dataclass
@@ -39,32 +37,6 @@ class TrainState:
     opt_state: Any
     rng: jax.Array
     skipped: jax.Array
-
-
-def build_model(model_config: ModelConfig, *, seed: int = 0, axis_name: str | None = DATA_AXIS):
-    """An HRModel from the config; BatchNorm statistics synchronise over ``axis_name`` when
-    ``model_config.sync_batchnorm`` (the train step always runs with that axis bound)."""
-    from hrjax.models import HRModel, load_pretrained_encoders
-
-    model = HRModel(
-        model_config.num_pose_nets,
-        width=model_config.width,
-        w_t_init=model_config.w_t_init,
-        w_q_init=model_config.w_q_init,
-        bn_axis_name=axis_name if model_config.sync_batchnorm else None,
-        rngs=nnx.Rngs(seed),
-    )
-    if pretrained_path(model_config):
-        load_pretrained_encoders(model, model_config.pretrained_encoder)
-    return model
-
-
-def pretrained_path(model_config: ModelConfig) -> str:
-    """The encoder weights to load: ``model.pretrained_encoder``, "" for random initialisation."""
-    from hrjax.config import RANDOM_INIT
-
-    path = model_config.pretrained_encoder
-    return "" if path.strip().lower() == RANDOM_INIT else path
 
 
 def make_schedule(optim_config: OptimConfig) -> optax.Schedule:
@@ -135,9 +107,7 @@ def _init_model_state(model_config: ModelConfig, seed: int):
     (docs/performance.md). The values agree with eager initialisation to float rounding.
     Pretrained encoder weights are read afterwards.
     """
-    from hrjax.models import load_pretrained_encoders
-
-    fresh = dataclasses.replace(model_config, pretrained_encoder="")
+    fresh = without_pretrained(model_config)
     graphdefs = []  # the static half, kept from the one trace (an eval_shape would build it again)
 
     def init():
@@ -185,7 +155,7 @@ def abstract_train_state(
     computing any array (used as the restore target of a checkpoint)."""
     optimizer = make_optimizer(config.optim) if optimizer is None else optimizer
     # Pretrained weights do not change shapes: skip reading them here.
-    model_config = dataclasses.replace(config.model, pretrained_encoder="")
+    model_config = without_pretrained(config.model)
     model_fn = model_fn or (lambda: build_model(model_config, seed=config.train.seed))
     abstract_model = nnx.eval_shape(model_fn)
     graphdef, params, batch_stats = split_model(abstract_model)

@@ -29,7 +29,7 @@ from jax import lax
 from jax.sharding import Mesh, PartitionSpec as P
 
 from hrjax.config import Config
-from hrjax.objective import example_keys  # noqa: F401 -- part of this module's interface
+from hrjax.objective import example_keys, total_loss  # example_keys: part of this module's interface
 from hrjax.train.state import DATA_AXIS, TrainState, make_optimizer
 from hrjax.xla_options import jit as _jit
 
@@ -41,8 +41,6 @@ Batch = Mapping[str, jax.Array]
 def objective_loss_fn(config: Config, axis_name: str | None = DATA_AXIS) -> LossFn:
     """The production loss: ``hrjax.objective.total_loss`` with the run's config; ``axis_name``
     makes a pooled batch reduction (``loss.batch_reduction="pooled"``) pool across devices."""
-    from hrjax.objective import total_loss
-
     def loss_fn(model, batch, key, step):
         return total_loss(model, batch, config, key, step, axis_name=axis_name)
 
