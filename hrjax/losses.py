@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from hrjax import kernels
-from hrjax.config import SMOOTHNESS_NORMALIZATIONS
+from hrjax.choices import AUTO_MASK_ERRORS, MASKED_MEAN_OVER, SMOOTHNESS_NORMALIZATIONS
 from hrjax.errors import HrjaxError
 from hrjax.geometry import inverse_warp
 from hrjax.jax_util import jax_values
@@ -31,8 +31,6 @@ SSIM_C2 = 0.03**2
 LOSS_IMAGE_MEAN = 0.45
 LOSS_IMAGE_STD = 0.225
 
-AUTO_MASK_ERRORS = ("photometric", "l1")
-MASKED_MEAN_OVER = ("valid", "valid_and_auto_mask")
 
 
 def box_mean_3x3(x: ArrayLike) -> jax.Array:

@@ -15,11 +15,10 @@ from collections.abc import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
-from flax import nnx
 from jax.typing import ArrayLike
 
-from hrjax import augment
-from hrjax.config import Config, LossConfig, augment_start_step
+from hrjax.augment.term import augment_start_step, augmentation_term, example_keys  # noqa: F401 -- old paths
+from hrjax.config import Config, LossConfig
 from hrjax.errors import HrjaxError
 from hrjax.losses import (
     l1_error,
@@ -33,18 +32,6 @@ from hrjax.median import median
 from hrjax.refinement import refine_poses
 
 DIRECTIONS = ("fwd", "bwd")
-
-
-def example_keys(key: jax.Array, batch: Mapping) -> jax.Array:
-    """(b,) keys, one per example of this shard: ``fold_in(key, global example index)``, the index
-    being ``batch["example_index"]`` (added by the train step).
-
-    The same example gets the same key on 1 or N devices (unlike ``split(key, b)`` per shard).
-    ``key``: a typed key or raw key data.
-    """
-    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.wrap_key_data(key)
-    return jax.vmap(lambda i: jax.random.fold_in(key, i))(batch["example_index"])
 
 
 def upsample(maps: ArrayLike, height: int, width: int) -> jax.Array:
@@ -364,71 +351,6 @@ def unsupervised_loss(
     return loss, terms
 
 
-def _augmentation(model, batch, ref_depth, config: Config, key: jax.Array, step):
-    """(alpha_4-free) L_aug and its terms, computed only when the gate is on (jax.lax.cond)."""
-    augment_config = config.augment
-    order = config.loss.compose_order
-    gate_key, aug_key = jax.random.split(key)  # the gate's coin and the poses are independent
-    if "example_index" in batch:
-        # One key per example from its global index (added by the train step), so N devices
-        # draw the poses one device would; the gate's coin stays shared by the whole batch.
-        aug_key = example_keys(aug_key, batch)
-    graphdef, pose_state = nnx.split(model.pose_nets)
-    w_t, w_q = model.w_t[...], model.w_q[...]
-    if not config.loss.learn_augment_weights:
-        w_t, w_q = jax.lax.stop_gradient(w_t), jax.lax.stop_gradient(w_q)
-    args = (
-        pose_state,
-        w_t,
-        w_q,
-        jnp.asarray(batch["reference"]),
-        jax.lax.stop_gradient(ref_depth),
-        jnp.asarray(batch["K"], ref_depth.dtype),
-        aug_key,
-    )
-
-    def with_batch_dependence(tree, image):
-        # Adds a zero computed from the batch: under shard_map, lax.cond needs both branches'
-        # outputs to vary across devices alike, and host-callback metrics or constant zeros
-        # would otherwise be device-invariant.
-        anchor = 0.0 * jnp.sum(image)
-        return jax.tree.map(lambda v: v + anchor.astype(v.dtype), tree)
-
-    def run(pose_state, w_t, w_q, image, depth, K, key):
-        # A copy: the model's own Variables change only through the nnx.update below.
-        pose_nets = nnx.merge(graphdef, pose_state, copy=True)
-        if augment_config.posenet_batchnorm == "running":
-            pose_nets.eval()  # the real pairs' statistics; the augmented ones leave them alone
-        loss, terms = augment.augmentation_loss(
-            pose_nets, w_t, w_q, image, depth, K, key, augment_config, order=order,
-            translation_distance=config.loss.augment_translation_distance,
-            rotation_distance=config.loss.augment_rotation_distance,
-        )
-        return with_batch_dependence((loss, dict(terms)), image), nnx.state(pose_nets)
-
-    start_step = augment_start_step(config)
-    always_on = augment_config.probability >= 1.0 and (
-        start_step <= 0 or (isinstance(step, int) and step >= start_step)
-    )
-    if always_on:
-        (loss, terms), new_state = run(*args)
-        active = jnp.ones((), loss.dtype)
-    else:
-        out_shape = jax.eval_shape(run, *args)[0]
-
-        def skip(pose_state, w_t, w_q, image, *_):
-            zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
-            return with_batch_dependence(zeros, image), pose_state
-
-        active = augment.augmentation_gate(gate_key, step, augment_config, start_step)
-        (loss, terms), new_state = jax.lax.cond(active, run, skip, *args)
-        active = active.astype(loss.dtype)
-    if augment_config.posenet_batchnorm != "batch_no_update":
-        nnx.update(model.pose_nets, new_state)  # the running statistics (parameters are unchanged)
-    named = {k if k.startswith("aug/") else f"aug/{k}": v for k, v in terms.items()}
-    return loss, active, named
-
-
 def total_loss(
     model,
     batch: Mapping[str, ArrayLike],
@@ -454,7 +376,7 @@ def total_loss(
     loss, terms, ref_depth = _predict_and_score(model, batch, config.loss, axis_name)
     terms["unsupervised"] = loss
     if config.augment.enabled and config.loss.augment_weight != 0.0:
-        aug_loss, active, aug_terms = _augmentation(model, batch, ref_depth, config, key, step)
+        aug_loss, active, aug_terms = augmentation_term(model, batch, ref_depth, config, key, step)
         loss = loss + config.loss.augment_weight * aug_loss
         terms.update(aug_terms)
         terms["augment"] = aug_loss

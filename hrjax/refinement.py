@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from hrjax.config import COMPOSE_ORDERS
+from hrjax.choices import COMPOSE_ORDERS
 from hrjax.errors import HrjaxError
 from hrjax.geometry import compose, inverse_warp, pose_vec_to_mat
 

@@ -2,7 +2,8 @@
 
 ``sample_pose`` draws T_aug (T_new_from_old) from per-axis clipped Gaussians; ``augment_view``
 forward-warps a frame through it and fills the H3 = dilate(H') - H' pixels; ``augmentation_loss``
-supervises every level of the PoseNet chain on (X^t, X^t_aug) with T_aug.
+supervises every level of the PoseNet chain on (X^t, X^t_aug) with T_aug; ``augmentation_term``
+is that loss as a term of the objective (the gate, the PoseNets' BatchNorm policy).
 
 Where Telea runs. ``filler="telea"`` calls OpenCV through a host callback inside the jitted
 step (``hrjax.kernels.host_callback``; batch-aware: one host call per shard and step) rather
@@ -26,7 +27,6 @@ from hrjax.augment.holes import (
     telea_mask,
 )
 from hrjax.augment.loss import (
-    augmentation_gate,
     augmentation_loss,
     augmentation_poses,
     augmented_views,
@@ -49,8 +49,9 @@ from hrjax.augment.sampling import (
     sample_pose_params,
 )
 from hrjax.augment.sharpen import disparity_edges, nearest_fill, sharpen_depth, sobel_magnitude
+from hrjax.augment.term import augment_start_step, augmentation_gate, augmentation_term, example_keys
 from hrjax.augment.view import augment_view, augment_view_timed
-from hrjax.config import FILLERS
+from hrjax.choices import FILLERS
 
 __all__ = [
     "FILLERS",
@@ -68,7 +69,10 @@ __all__ = [
     "view_options",
     "augment_view",
     "augment_view_timed",
+    "augment_start_step",
     "augmentation_gate",
+    "augmentation_term",
+    "example_keys",
     "augmentation_loss",
     "augmentation_poses",
     "augmented_views",

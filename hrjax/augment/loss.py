@@ -11,7 +11,8 @@ from jax.typing import ArrayLike
 
 from hrjax.augment.sampling import matrix_to_euler, negated_pose, sample_pose
 from hrjax.augment.view import augment_view_timed
-from hrjax.config import ROTATION_DISTANCES, TRANSLATION_DISTANCES, AugmentConfig
+from hrjax.choices import ROTATION_DISTANCES, TRANSLATION_DISTANCES
+from hrjax.config import AugmentConfig
 from hrjax.geometry import invert, matrix_to_quaternion
 from hrjax.median import median
 from hrjax.refinement import PoseNetFn, refine_poses
@@ -277,16 +278,3 @@ def augmentation_loss(
     if augment_config.filler == "telea":
         terms["aug/telea_ms"] = jax.lax.stop_gradient(jnp.sum(elapsed_ms))
     return loss, terms
-
-
-def augmentation_gate(
-    key: jax.Array, step: ArrayLike, augment_config: AugmentConfig, start_step: int | None = None
-) -> jax.Array:
-    """Boolean scalar: is L_aug on for this batch? ``enabled``, ``step >= start_step`` (default
-    ``augment_config.start_step``; ``hrjax.config.augment_start_step`` resolves the fraction) and
-    a coin with ``probability``. Use the same key on every device so the whole global batch agrees."""
-    if not augment_config.enabled:
-        return jnp.zeros((), bool)
-    start_step = augment_config.start_step if start_step is None else start_step
-    coin = jax.random.uniform(key, ()) < augment_config.probability
-    return (jnp.asarray(step) >= start_step) & coin

@@ -14,7 +14,7 @@ from hrjax.augment.holes import (
     telea_fill_timed,
 )
 from hrjax.augment.sharpen import sharpen_depth
-from hrjax.config import FILLERS, PADDINGS
+from hrjax.choices import FILLERS, PADDINGS
 from hrjax.geometry import forward_warp, landing_counts
 
 

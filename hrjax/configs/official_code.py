@@ -14,8 +14,8 @@ the depth sharpened before the splat, the collision mask, H2 a 4x4 dilation, Gau
 (--aug-padding gauss), the inverse chain supervised with the negated pose, per-component
 translation and Euler-angle distances (--augloss-mode euler), w_t = 0 and w_r = -2.5. (The
 README's depth command instead passes --aug-padding zero --augloss-mode quat:
-``hrjax.config.OFFICIAL_README_AUGMENTATION``; its --aug-prob 2.0 is the schedule above,
-train.py's default --aug-prob 0.5 is ``hrjax.config.OFFICIAL_DEFAULT_SCHEDULE``.)
+``hrjax.configs.OFFICIAL_README_AUGMENTATION``; its --aug-prob 2.0 is the schedule above,
+train.py's default --aug-prob 0.5 is ``hrjax.configs.OFFICIAL_DEFAULT_SCHEDULE``.)
 """
 
 import dataclasses

@@ -10,7 +10,8 @@ from __future__ import annotations
 from dataclasses import fields, replace
 from pathlib import Path
 
-from hrjax.config import DATASETS, Config, DataConfig
+from hrjax.choices import DATASETS
+from hrjax.config import Config, DataConfig
 from hrjax.data.folder import FolderPairs, folder_frames
 from hrjax.data.kitti_odom import KittiOdometryPairs, odometry_frames, read_depth, read_poses
 from hrjax.data.kitti_raw import KittiRawPairs, raw_split_frames, read_split

@@ -1,23 +1,18 @@
-"""Typed, validated experiment configurations.
+"""The experiment config: typed sections of frozen dataclasses and their validation.
 
-An experiment is a Python file with ``get_config() -> Config`` (big_vision style). The shipped
-ones live in ``hrjax/configs/`` (``configs/`` at the repository root points there) and can be
-named without a path: ``load_config("paper_table3b_augmentation")``. Values are overridden with
-``key=value`` strings (``--set loss.geometry_weight=0.2``), parsed by the field's type.
+``Config`` has the sections ``model``, ``loss``, ``augment``, ``data``, ``optim`` and ``train``;
+``validate`` checks value ranges and choices (``hrjax.choices``) and names the key at fault.
+Reading configs from files, ``--set`` strings and JSON is ``hrjax.config.io``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import json
-import typing
-from collections.abc import Iterable
-from pathlib import Path
 
+from hrjax.choices import CHOICES
 from hrjax.errors import HrjaxError
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+RANDOM_INIT = "none"  # model.pretrained_encoder=none: random initialisation, on purpose
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,8 +24,8 @@ class ModelConfig:
     w_t_init: float = 0.0
     w_q_init: float = -3.0
     sync_batchnorm: bool = True  # BatchNorm statistics over the whole global batch
-    # .npz from tools/convert_resnet18.py; "" = random init, "none" = random init on purpose
-    # (no warning where expects_pretrained)
+    # .npz from tools/convert_resnet18.py; "" = not set (random init, with a warning where
+    # expects_pretrained), RANDOM_INIT = random init on purpose
     pretrained_encoder: str = ""
     expects_pretrained: bool = False  # the paper's configs: ImageNet-initialised encoders
 
@@ -41,7 +36,7 @@ class LossConfig:
     # alpha_2 and alpha_3 as the official code computes them (geometry 0.5, smoothness 0.1). The
     # paper's text gives 0.1 and 0.5, the two swapped; with L^GC at 0.1 the weight mask
     # 1 - D^diff makes inconsistent depth pay wherever sigma > 0.1 and the DepthNet collapses
-    # to flat maps at different scales (docs/results.md). PAPER_TEXT_WEIGHTS below.
+    # to flat maps at different scales (docs/results.md). hrjax.configs.PAPER_TEXT_WEIGHTS.
     geometry_weight: float = 0.5  # alpha_2
     smoothness_weight: float = 0.1  # alpha_3
     augment_weight: float = 2.0  # alpha_4 (official code: 1.0)
@@ -98,7 +93,7 @@ class AugmentConfig:
     # "relative": translation sigmas and clips are fractions of the median depth of the warped
     # frame (monocular depth has no fixed scale; these keep 86 % of a synthetic view's pixels
     # hit on average, docs/results.md); "absolute": in the network's depth units, as the
-    # official code's (0.05, 0.025, 0.25) / (0.1, 0.075, 0.5): ABSOLUTE_TRANSLATION below.
+    # official code's (0.05, 0.025, 0.25) / (0.1, 0.075, 0.5): hrjax.configs.ABSOLUTE_TRANSLATION.
     translation_units: str = "relative"
     translation_sigma: tuple[float, float, float] = (0.01, 0.005, 0.05)
     translation_clip: tuple[float, float, float] = (0.02, 0.015, 0.1)
@@ -130,26 +125,6 @@ class AugmentConfig:
     # real pairs, not updated by the augmented ones) or "batch_no_update" (their own batch
     # statistics, but the running statistics that evaluation uses come from the real pairs only).
     posenet_batchnorm: str = "batch"
-
-
-# The paper's text's alpha_2 (L^GC) and alpha_3 (L^smooth), swapped against its official code.
-PAPER_TEXT_WEIGHTS = ("loss.geometry_weight=0.1", "loss.smoothness_weight=0.5")
-
-# The official code's translation ranges, in its absolute depth units (--set strings).
-ABSOLUTE_TRANSLATION = (
-    "augment.translation_units=absolute",
-    "augment.translation_sigma=0.05,0.025,0.25",
-    "augment.translation_clip=0.1,0.075,0.5",
-)
-
-
-# The official README's depth-training command where it departs from train.py's defaults
-# (config official_code follows the defaults): --aug-padding zero --augloss-mode quat.
-OFFICIAL_README_AUGMENTATION = ("augment.padding=zero", "loss.augment_rotation_distance=quat")
-
-# train.py's default schedule, --aug-prob 0.5: a coin per batch from the first step (config
-# official_code follows the README's --aug-prob 2.0: every batch from halfway).
-OFFICIAL_DEFAULT_SCHEDULE = ("augment.start_fraction=0", "augment.probability=0.5")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,41 +194,13 @@ class Config:
         return validate(dataclasses.replace(self, **sections))
 
 
-# The choices of the string options, here once; the modules that act on them import them.
-COMPOSE_ORDERS = ("consistent", "paper")
-SMOOTHNESS_NORMALIZATIONS = ("max", "min")
-FILLERS = ("telea", "diffuse")
-PADDINGS = ("zero", "gauss")
-TRANSLATION_DISTANCES = ("norm", "component_mean")
-ROTATION_DISTANCES = ("quaternion", "euler", "quat")
-DATASETS = ("kitti_raw", "kitti_odom", "folder", "synthetic")
-
-_CHOICES = {
-    "loss.compose_order": COMPOSE_ORDERS,
-    "loss.smoothness_normalization": SMOOTHNESS_NORMALIZATIONS,
-    "loss.auto_mask_error": ("photometric", "l1"),
-    "loss.masked_mean_over": ("valid", "valid_and_auto_mask"),
-    "loss.loss_images": ("unit", "normalized"),
-    "loss.batch_reduction": ("per_example", "pooled"),
-    "loss.depth_upsampling": ("bilinear_disparity", "nearest_depth"),
-    "augment.filler": FILLERS,
-    "augment.padding": PADDINGS,
-    "augment.inverse_label": ("exact", "negated"),
-    "loss.augment_translation_distance": TRANSLATION_DISTANCES,
-    "loss.augment_rotation_distance": ROTATION_DISTANCES,
-    "augment.translation_units": ("relative", "absolute"),
-    "augment.posenet_batchnorm": ("batch", "running", "batch_no_update"),
-    "data.dataset": DATASETS,
-}
-
-
 def validate(config: Config) -> Config:
     """Checks value ranges and choices; raises HrjaxError naming the key."""
 
     def fail(key: str, message: str):
         raise HrjaxError(f"config {config.name!r}: {key} {message}")
 
-    for key, choices in _CHOICES.items():
+    for key, choices in CHOICES.items():
         value = get_value(config, key)
         if value not in choices:
             fail(key, f"is {value!r}, expected one of {', '.join(choices)}")
@@ -314,192 +261,9 @@ def get_value(config: Config, key: str):
     return obj
 
 
-def _field_types(cls) -> dict[str, typing.Any]:
-    return typing.get_type_hints(cls)
-
-
-def _parse(text: str, annotation, key: str):
-    """Parses a command-line string into the type of a config field."""
-    origin = typing.get_origin(annotation)
-    try:
-        if annotation is bool:
-            lowered = text.strip().lower()
-            if lowered in ("1", "true", "yes", "on"):
-                return True
-            if lowered in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(text)
-        if annotation is int:
-            return int(text)
-        if annotation is float:
-            return float(text)
-        if annotation is str:
-            return text
-        if origin is tuple:
-            args = typing.get_args(annotation)
-            stripped = text.strip().strip("()[]")
-            items = [item.strip() for item in stripped.split(",") if item.strip()]
-            if len(args) == 2 and args[1] is Ellipsis:
-                return tuple(_parse(item, args[0], key) for item in items)
-            if len(items) != len(args):
-                raise ValueError(f"expected {len(args)} comma-separated values")
-            return tuple(_parse(item, arg, key) for item, arg in zip(items, args))
-    except ValueError as err:
-        raise HrjaxError(f"--set {key}={text}: cannot read as {_type_name(annotation)} ({err})") from None
-    raise HrjaxError(f"--set {key}: unsupported field type {annotation}")
-
-
-def _type_name(annotation) -> str:
-    return getattr(annotation, "__name__", str(annotation))
-
-
-def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
-    """Applies ``section.field=value`` strings; an unknown key is an error."""
-    for item in overrides:
-        if "=" not in item:
-            raise HrjaxError(f"--set {item!r}: expected key=value, e.g. loss.geometry_weight=0.2")
-        key, text = item.split("=", 1)
-        key = key.strip()
-        parts = key.split(".")
-        sections = _field_types(Config)
-        if len(parts) == 1 and parts[0] in ("name", "description"):
-            config = dataclasses.replace(config, **{parts[0]: text})
-            continue
-        if len(parts) != 2 or parts[0] not in sections or not dataclasses.is_dataclass(sections[parts[0]]):
-            raise HrjaxError(f"--set {key}: unknown config key (sections: {', '.join(_section_names())})")
-        section_name, field_name = parts
-        section = getattr(config, section_name)
-        fields = _field_types(type(section))
-        if field_name not in fields:
-            raise HrjaxError(
-                f"--set {key}: unknown config key; {section_name} has {', '.join(sorted(fields))}"
-            )
-        value = _parse(text, fields[field_name], key)
-        config = dataclasses.replace(
-            config, **{section_name: dataclasses.replace(section, **{field_name: value})}
-        )
-    return validate(config)
-
-
-def _section_names() -> list[str]:
-    return [name for name, t in _field_types(Config).items() if dataclasses.is_dataclass(t)]
-
-
-def available_configs() -> list[str]:
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.name.startswith("_"))
-
-
-def _resolve(name_or_path: str) -> Path:
-    path = Path(name_or_path)
-    if path.suffix == ".py" or len(path.parts) > 1:
-        if not path.exists():
-            raise HrjaxError(f"config file {path} does not exist")
-        return path
-    shipped = CONFIG_DIR / f"{name_or_path}.py"
-    if not shipped.exists():
-        raise HrjaxError(
-            f"unknown config {name_or_path!r}; shipped configs: {', '.join(available_configs())}"
-        )
-    return shipped
-
-
-def load_config(name_or_path: str, overrides: Iterable[str] = ()) -> Config:
-    """Loads ``get_config()`` from a config file (or a shipped config by name) and applies overrides."""
-    path = _resolve(name_or_path)
-    spec = importlib.util.spec_from_file_location(f"hrjax_config_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    try:
-        spec.loader.exec_module(module)
-    except Exception as err:  # a user's config file: report where it broke
-        raise HrjaxError(f"config file {path}: {type(err).__name__}: {err}") from err
-    if not hasattr(module, "get_config"):
-        raise HrjaxError(f"config file {path} defines no get_config()")
-    try:
-        config = module.get_config()
-    except HrjaxError:
-        raise
-    except Exception as err:  # a user's get_config(): report where it broke
-        raise HrjaxError(f"config file {path}: get_config() raised {type(err).__name__}: {err}") from err
-    if not isinstance(config, Config):
-        raise HrjaxError(f"config file {path}: get_config() returned {type(config).__name__}, not Config")
-    return apply_overrides(validate(config), overrides)
-
-
-def to_dict(config: Config) -> dict:
-    return dataclasses.asdict(config)
-
-
-def from_dict(data: dict) -> Config:
-    """Inverse of ``to_dict`` (e.g. the config.json of a work directory); unknown keys are errors."""
-    sections = {}
-    hints = _field_types(Config)
-    for key, value in data.items():
-        if key not in hints:
-            raise HrjaxError(f"config: unknown key {key!r}")
-        cls = hints[key]
-        if dataclasses.is_dataclass(cls):
-            fields = _field_types(cls)
-            unknown = set(value) - set(fields)
-            if unknown:
-                raise HrjaxError(f"config: unknown keys in {key}: {', '.join(sorted(unknown))}")
-            sections[key] = cls(
-                **{k: tuple(v) if typing.get_origin(fields[k]) is tuple else v for k, v in value.items()}
-            )
-        else:
-            sections[key] = value
-    return validate(Config(**sections))
-
-
-def dumps(config: Config) -> str:
-    return json.dumps(to_dict(config), indent=2, sort_keys=True)
-
-
-RANDOM_INIT = "none"  # model.pretrained_encoder=none: random initialisation, on purpose
-
-
-def pretrained_warning(config: Config) -> str | None:
-    """One line when a config meant for ImageNet-initialised encoders has none, else None."""
-    if not config.model.expects_pretrained or config.model.pretrained_encoder:
-        return None
-    return (f"config {config.name!r} expects ImageNet-initialised encoders (the paper's setting), but "
-            "model.pretrained_encoder is empty: training from RANDOM weights. Convert torchvision's "
-            "resnet18 with tools/convert_resnet18.py and pass --set model.pretrained_encoder=resnet18.npz, "
-            f"or --set model.pretrained_encoder={RANDOM_INIT} to train from random weights on purpose")
-
-
-def augment_start_step(config: Config) -> int:
-    """The first step with augmentation: the later of ``augment.start_step`` and
-    ``augment.start_fraction * train.num_steps`` (rounded up)."""
-    import math
-
-    fraction_step = math.ceil(config.augment.start_fraction * config.train.num_steps)
-    return max(int(config.augment.start_step), int(fraction_step))
-
-
 def section_replace(config: Config, **changes) -> Config:
     """``section_replace(cfg, loss=dict(geometry_weight=0.2))``: field-level edits of sections."""
     updated = {
         name: dataclasses.replace(getattr(config, name), **fields) for name, fields in changes.items()
     }
     return validate(dataclasses.replace(config, **updated))
-
-
-__all__ = [
-    "AugmentConfig",
-    "Config",
-    "DataConfig",
-    "LossConfig",
-    "ModelConfig",
-    "OptimConfig",
-    "TrainConfig",
-    "apply_overrides",
-    "augment_start_step",
-    "pretrained_warning",
-    "available_configs",
-    "dumps",
-    "from_dict",
-    "load_config",
-    "section_replace",
-    "to_dict",
-    "validate",
-]
