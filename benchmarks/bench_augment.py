@@ -128,7 +128,7 @@ def view_rows(shape_name, image, depth, K, T_aug, repeats, stat) -> list[Row]:
     fns = {"reference": lambda: numpy_views(image, depth, T_aug, K)}
     for filler in ("telea", "diffuse"):
         config = AugmentConfig(filler=filler)
-        fn = jax.jit(lambda i, d, T, k, c=config: augmented_views(i, d, T, k, c)[0][0])
+        fn = jax.jit(lambda i, d, T, k, c=config: augmented_views(i, d, T, k, c).image)
         fns[filler] = functools.partial(fn, image, depth, T_aug, K)
     splat, _, hit = jax.jit(jax.vmap(forward_warp))(image, depth, T_aug, K)
     _, _, fill = jax.vmap(hole_masks)(hit)
@@ -167,7 +167,7 @@ def step_rows(shape_name, image, depth, K, key, width, repeats, stat) -> list[Ro
         model = nnx.merge(graphdef, params, rest, copy=True)
         depth = predicted_depth(model, image)
         T_aug = sample_poses(key, image.shape[0], config)
-        (augmented, *_), _ = augmented_views(image, depth, T_aug, K, config)
+        augmented = augmented_views(image, depth, T_aug, K, config).image
         poses = refine_poses(model.pose_nets, image, augmented, depth, K)
         return supervised_pose_loss(poses, T_aug, model.w_t[...], model.w_q[...])[0]
 

@@ -56,7 +56,7 @@ def main():
     fns = {}
     for name, sharpen in (("views", False), ("views + sharpen", True)):
         config = dataclasses.replace(base, sharpen_depth=sharpen)
-        fns[name] = jax.jit(lambda i, d, T, k, c=config: augmented_views(i, d, T, k, c)[0][0])
+        fns[name] = jax.jit(lambda i, d, T, k, c=config: augmented_views(i, d, T, k, c).image)
     fns["sharpen alone"] = jax.jit(jax.vmap(sharpen_depth))
     calls = {
         "views": lambda: fns["views"](image, depth, T_aug, K),

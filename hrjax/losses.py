@@ -6,6 +6,7 @@ docstring says so; ``pair_losses`` is per example (vmap it over the batch).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -15,6 +16,7 @@ from jax.typing import ArrayLike
 
 from hrjax import kernels
 from hrjax.choices import AUTO_MASK_ERRORS, MASKED_MEAN_OVER, SMOOTHNESS_NORMALIZATIONS
+from hrjax.config import LossConfig
 from hrjax.errors import HrjaxError
 from hrjax.geometry import inverse_warp
 from hrjax.jax_util import jax_values
@@ -229,6 +231,66 @@ class PairLosses(NamedTuple):
     count: jax.Array  # () pixels divided by: sum(valid), or sum(valid M^auto) (mean_over)
 
 
+@dataclasses.dataclass(frozen=True)
+class PairLossOptions:
+    """How L^R and L^GC of one pair are computed and reduced, checked once when built.
+
+    l1_weight: lambda of sigma (0.15).
+    auto_mask: use M^auto = [e(X^w, target) < e(reference, target)]; else all ones.
+    weight_mask: use M^weight = 1 - D^diff in L^R; else all ones.
+    auto_mask_error: e of the auto-mask: "photometric" (sigma) or "l1" (the official code:
+      ``mean_c clip(|X^w - target|, 0, 1)`` against the unclipped ``mean_c |reference - target|``).
+    mean_over: "valid" (``sum(valid)`` divides) or "valid_and_auto_mask" (the official code:
+      ``sum(valid M^auto)``, the pixels the means are taken over).
+    min_mask_elements: > 0: each loss is 0 unless its mask keeps more than this many elements,
+      counted per channel of the quantity (C per pixel for L^R, 1 for L^GC), as the official
+      ``mean_on_mask`` (10000; there it counts the whole batch: loss.batch_reduction).
+    clip_l1: sigma's per-channel ``|X^w - target|`` clipped to [0, 1] (the official code; it
+      matters for normalised images).
+    """
+
+    l1_weight: float = 0.15
+    auto_mask: bool = True
+    weight_mask: bool = True
+    auto_mask_error: str = "photometric"
+    mean_over: str = "valid"
+    min_mask_elements: int = 0
+    clip_l1: bool = False
+
+    def __post_init__(self):
+        if self.auto_mask_error not in AUTO_MASK_ERRORS:
+            raise HrjaxError(
+                f"auto-mask error {self.auto_mask_error!r} is not one of {', '.join(AUTO_MASK_ERRORS)} "
+                "(loss.auto_mask_error)"
+            )
+        if self.mean_over not in MASKED_MEAN_OVER:
+            raise HrjaxError(
+                f"masked mean over {self.mean_over!r} is not one of {', '.join(MASKED_MEAN_OVER)} "
+                "(loss.masked_mean_over)"
+            )
+
+    @classmethod
+    def from_config(cls, loss_config: LossConfig) -> "PairLossOptions":
+        """The options ``loss_config`` selects for each pair. With ``batch_reduction="pooled"``
+        the threshold is 0 here: it applies to the batch's count, after the per-pair losses."""
+        pooled = loss_config.batch_reduction == "pooled"
+        return cls(
+            l1_weight=loss_config.l1_weight,
+            auto_mask=loss_config.auto_mask,
+            weight_mask=loss_config.weight_mask,
+            auto_mask_error=loss_config.auto_mask_error,
+            mean_over=loss_config.masked_mean_over,
+            min_mask_elements=0 if pooled else loss_config.min_mask_elements,
+            clip_l1=loss_config.loss_images == "normalized",
+        )
+
+
+def _options(options: PairLossOptions | None, overrides: dict) -> PairLossOptions:
+    """``options`` (default ``PairLossOptions()``) with keyword ``overrides`` of its fields."""
+    options = PairLossOptions() if options is None else options
+    return dataclasses.replace(options, **overrides) if overrides else options
+
+
 def pair_losses(
     target: ArrayLike,
     reference: ArrayLike,
@@ -236,7 +298,10 @@ def pair_losses(
     ref_depth: ArrayLike,
     T_ref_from_tgt: ArrayLike,
     K: ArrayLike,
-    **options,
+    options: PairLossOptions | None = None,
+    *,
+    identity_error: ArrayLike | None = None,
+    **overrides,
 ) -> PairLosses:
     """L^R and L^GC (design.md 2.2) for one example, one direction, one level and one scale.
 
@@ -244,14 +309,15 @@ def pair_losses(
       target, reference: (H, W, C) images.
       tgt_depth, ref_depth: (H, W) full-resolution depths of the two views.
       T_ref_from_tgt: (4, 4) pose; K: (3, 3) intrinsics.
-      **options: the keyword arguments of ``losses_from_warp`` (l1_weight, auto_mask, ...).
+      options, identity_error, overrides: as ``losses_from_warp``.
 
     ``inverse_warp`` of the reference with the target's depth, then ``losses_from_warp``.
     """
     warped, valid, projected, sampled = inverse_warp(
         reference, tgt_depth, T_ref_from_tgt, K, ref_depth
     )
-    return losses_from_warp(target, reference, warped, valid, projected, sampled, **options)
+    return losses_from_warp(target, reference, warped, valid, projected, sampled,
+                            _options(options, overrides), identity_error=identity_error)
 
 
 def losses_from_warp(
@@ -261,83 +327,59 @@ def losses_from_warp(
     valid: ArrayLike,
     projected: ArrayLike,
     sampled: ArrayLike,
+    options: PairLossOptions | None = None,
     *,
-    l1_weight: float = 0.15,
-    auto_mask: bool = True,
-    weight_mask: bool = True,
     identity_error: ArrayLike | None = None,
-    auto_mask_error: str = "photometric",
-    mean_over: str = "valid",
-    min_mask_elements: int = 0,
-    clip_l1: bool = False,
+    **overrides,
 ) -> PairLosses:
     """L^R and L^GC of one example from the outputs of ``inverse_warp``.
 
     Args:
       target: (H, W, C) image; reference: (H, W, C) image, for the auto-mask's comparison (may be
-        None when ``identity_error`` is given or ``auto_mask`` is off).
+        None when ``identity_error`` is given or ``options.auto_mask`` is off).
       warped, valid, projected, sampled: (H, W, C), (H, W) x3: X^w, the valid mask, D^pro, D^warp.
-      l1_weight: lambda of sigma (0.15).
-      auto_mask: use M^auto = [e(X^w, target) < e(reference, target)]; else all ones.
-      weight_mask: use M^weight = 1 - D^diff in L^R; else all ones.
+      options: ``PairLossOptions`` (default: design.md 2.2); ``overrides``: some of its fields as
+        keywords (``auto_mask=False``), checked as the options are.
       identity_error: optional precomputed (H, W) e(reference, target) for the auto-mask
         (it does not depend on level or scale); it must be the error ``auto_mask_error`` names.
-      auto_mask_error: e of the auto-mask: "photometric" (sigma) or "l1" (the official code:
-        ``mean_c clip(|X^w - target|, 0, 1)`` against the unclipped ``mean_c |reference - target|``).
-      mean_over: "valid" (``sum(valid)`` divides) or "valid_and_auto_mask" (the official code:
-        ``sum(valid M^auto)``, the pixels the means are taken over).
-      min_mask_elements: > 0: each loss is 0 unless its mask keeps more than this many elements,
-        counted per channel of the quantity (C per pixel for L^R, 1 for L^GC), as the official
-        ``mean_on_mask`` (10000; there it counts the whole batch: loss.batch_reduction).
-      clip_l1: sigma's per-channel ``|X^w - target|`` clipped to [0, 1] (the official code; it
-        matters for normalised images).
 
     With the defaults, both losses are means over the valid pixels (pixels whose point lands
     inside the reference image in front of the camera): ``sum(valid * M * x) / sum(valid)``, 0 if
     none is valid. The auto-mask is a 0/1 mask without gradient; the weight mask keeps its
     gradient.
     """
-    if auto_mask_error not in AUTO_MASK_ERRORS:
-        raise HrjaxError(
-            f"auto-mask error {auto_mask_error!r} is not one of {', '.join(AUTO_MASK_ERRORS)} "
-            "(loss.auto_mask_error)"
-        )
-    if mean_over not in MASKED_MEAN_OVER:
-        raise HrjaxError(
-            f"masked mean over {mean_over!r} is not one of {', '.join(MASKED_MEAN_OVER)} "
-            "(loss.masked_mean_over)"
-        )
+    o = _options(options, overrides)
     target = jnp.asarray(target)
     warped = jnp.asarray(warped, target.dtype)
     valid = jnp.asarray(valid, target.dtype)
-    error = photometric_error(warped, target, l1_weight, clip_l1=clip_l1)
+    error = photometric_error(warped, target, o.l1_weight, clip_l1=o.clip_l1)
     diff = depth_inconsistency(projected, sampled)
-    if auto_mask:
+    if o.auto_mask:
         if identity_error is None:
-            if auto_mask_error == "l1":  # unclipped, as the official code
+            if o.auto_mask_error == "l1":  # unclipped, as the official code
                 identity_error = l1_error(reference, target)
             else:
-                identity_error = photometric_error(reference, target, l1_weight, clip_l1=clip_l1)
-        compared = l1_error(warped, target, clip=True) if auto_mask_error == "l1" else error
+                identity_error = photometric_error(reference, target, o.l1_weight, clip_l1=o.clip_l1)
+        compared = l1_error(warped, target, clip=True) if o.auto_mask_error == "l1" else error
         mask_auto = jax.lax.stop_gradient((compared < identity_error).astype(error.dtype))
     else:
         mask_auto = jnp.ones_like(error)
-    mask_weight = 1.0 - diff if weight_mask else jnp.ones_like(error)
+    mask_weight = 1.0 - diff if o.weight_mask else jnp.ones_like(error)
     photometric_map = mask_weight * mask_auto * error
     geometry_map = mask_auto * diff
     photometric_sum = jnp.sum(photometric_map * valid, axis=(-2, -1))
     geometry_sum = jnp.sum(geometry_map * valid, axis=(-2, -1))
-    mask = valid if mean_over == "valid" else valid * mask_auto
+    mask = valid if o.mean_over == "valid" else valid * mask_auto
     count = jnp.sum(mask, axis=(-2, -1))
-    if mean_over == "valid" and min_mask_elements <= 0:
+    if o.mean_over == "valid" and o.min_mask_elements <= 0:
         photometric = masked_mean(photometric_map, valid)
         geometry = masked_mean(geometry_map, valid)
     else:
         channels = target.shape[-1]
         photometric = mean_of_sums(
-            photometric_sum, count, elements_per_pixel=channels, min_elements=min_mask_elements
+            photometric_sum, count, elements_per_pixel=channels, min_elements=o.min_mask_elements
         )
-        geometry = mean_of_sums(geometry_sum, count, min_elements=min_mask_elements)
+        geometry = mean_of_sums(geometry_sum, count, min_elements=o.min_mask_elements)
     return PairLosses(
         photometric,
         geometry,

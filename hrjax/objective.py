@@ -21,6 +21,7 @@ from hrjax.augment.term import augment_start_step, augmentation_term, example_ke
 from hrjax.config import Config, LossConfig
 from hrjax.errors import HrjaxError
 from hrjax.losses import (
+    PairLossOptions,
     l1_error,
     mean_of_sums,
     normalize_image,
@@ -174,16 +175,16 @@ def losses_from_predictions(
     images_tgt = jnp.concatenate([target, reference], axis=0)
     images_ref = jnp.concatenate([reference, target], axis=0)
     K2 = jnp.concatenate([K, K], axis=0)
+    options = PairLossOptions.from_config(loss_config)
     # The official code's losses see normalised images, each channel's |difference| clipped to
     # [0, 1] (in [0, 1] images the clip changes nothing, so the default keeps the kernels).
-    clip_l1 = loss_config.loss_images == "normalized"
-    if clip_l1:
+    if options.clip_l1:
         images_tgt, images_ref = normalize_image(images_tgt), normalize_image(images_ref)
-    if loss_config.auto_mask_error == "l1":
+    if options.auto_mask_error == "l1":
         identity_error = l1_error(images_ref, images_tgt)  # unclipped, as the official code
     else:
         identity_error = photometric_error(
-            images_ref, images_tgt, loss_config.l1_weight, clip_l1=clip_l1
+            images_ref, images_tgt, options.l1_weight, clip_l1=options.clip_l1
         )
     pooled = loss_config.batch_reduction == "pooled"
     depths_tgt = [jnp.concatenate([t, r], axis=0) for t, r in zip(tgt_depths, ref_depths)]
@@ -205,23 +206,7 @@ def losses_from_predictions(
         )
 
     def one(tgt, ref, tgt_depth, ref_depth, T, K, identity):
-        out = pair_losses(
-            tgt,
-            ref,
-            tgt_depth,
-            ref_depth,
-            T,
-            K,
-            l1_weight=loss_config.l1_weight,
-            auto_mask=loss_config.auto_mask,
-            weight_mask=loss_config.weight_mask,
-            identity_error=identity,
-            auto_mask_error=loss_config.auto_mask_error,
-            mean_over=loss_config.masked_mean_over,
-            # Pooled, the threshold applies to the batch's count, after the vmap.
-            min_mask_elements=0 if pooled else loss_config.min_mask_elements,
-            clip_l1=clip_l1,
-        )
+        out = pair_losses(tgt, ref, tgt_depth, ref_depth, T, K, options, identity_error=identity)
         kept = jnp.sum(out.valid * out.auto_mask) / jnp.maximum(jnp.sum(out.valid), 1.0)
         if pooled:  # the numerators and the count, reduced over the batch below
             return (

@@ -99,7 +99,7 @@ def test_dilation_5_reaches_two_pixels():
 
 @pytest.mark.parametrize("filler", ["telea", "diffuse"])
 def test_small_holes_filled_large_interior_zero_hits_untouched(filler):
-    fill_fn = telea_fill if filler == "telea" else diffuse_fill
+    fill_fn = (lambda *a: telea_fill(*a).image) if filler == "telea" else diffuse_fill
     n = 24
     image = smooth_image(4 * n, 4 * n)[:n, :n]  # about 0.02 per pixel at most
     hit = np.ones((n, n), np.float32)
@@ -137,7 +137,7 @@ def test_zeros_of_large_holes_do_not_bleed_into_the_fill():
     colour = 0.8
     splat, hit, H1, H2, H3 = _flat_scene(colour=colour)
     fill = H3 > 0
-    ours = np.asarray(telea_fill(splat, H1, H3))
+    ours = np.asarray(telea_fill(splat, H1, H3).image)
     # OpenCV's Telea is biased by up to 2 uint8 levels even on a constant image.
     np.testing.assert_allclose(ours[fill], colour, atol=3 / 255)
     # The official recipe: zero the large holes, inpaint with mask H3 only. Telea then takes the
@@ -200,7 +200,7 @@ def test_telea_callback_under_jit_and_vmap_calls_the_host_once(monkeypatch):
     assert calls == [(B, H, W, 3)]  # the host runs asynchronously: count after the result is ready
     assert ms.shape == (B,) and np.all(np.asarray(ms) > 0)
     for b in range(B):
-        np.testing.assert_array_equal(out[b], telea_fill(splats[b], hits[b], fills[b]))
+        np.testing.assert_array_equal(out[b], telea_fill(splats[b], hits[b], fills[b]).image)
 
 
 def test_telea_has_no_gradient_path():
@@ -290,8 +290,8 @@ def test_telea_other_channel_counts(channels):
     grey = smooth_image(4 * H, 4 * W)[:H, :W, :1]
     hit = random_hits(H, W, 5)
     fill = np.asarray(hole_masks(hit, 3)[2])
-    rgb = np.asarray(telea_fill(np.repeat(grey, 3, -1) * hit[..., None], hit, fill))
-    out = np.asarray(telea_fill(np.repeat(grey, channels, -1) * hit[..., None], hit, fill))
+    rgb = np.asarray(telea_fill(np.repeat(grey, 3, -1) * hit[..., None], hit, fill).image)
+    out = np.asarray(telea_fill(np.repeat(grey, channels, -1) * hit[..., None], hit, fill).image)
     assert out.shape == (H, W, channels)
     np.testing.assert_array_equal(out, np.repeat(rgb[..., :1], channels, -1))
     np.testing.assert_allclose(out[fill > 0], np.repeat(grey, channels, -1)[fill > 0], atol=0.05)

@@ -148,7 +148,7 @@ def test_networks_see_only_the_two_images_and_the_refined_virtual_view():
     seen = [tuple(np.asarray(x) for x in pair) for pair in run()]
     assert len(seen) == 2
     T_aug = augmentation_poses(KEY, depth, CONFIG)
-    (augmented, *_), _ = augmented_views(image, depth, T_aug, K, CONFIG)
+    augmented = augmented_views(image, depth, T_aug, K, CONFIG).image
     np.testing.assert_array_equal(seen[0][0], image)
     np.testing.assert_allclose(seen[0][1], augmented, atol=1e-6)
     np.testing.assert_array_equal(seen[1][0], image)
@@ -298,7 +298,7 @@ def test_relative_translation_makes_the_view_independent_of_the_depth_scale(fill
     def views(depth, config_index):
         config = (relative, absolute)[config_index]
         T = augmentation_poses(KEY, depth, config)
-        (view, _, hit, _, _), _ = augmented_views(image, depth, T, K, config)
+        view, _, hit, _, _, _ = augmented_views(image, depth, T, K, config)
         return T, view, hit
 
     views = jax.jit(views.__wrapped__, static_argnums=1)
@@ -342,7 +342,7 @@ def test_default_ranges_keep_most_of_a_synthetic_view_and_the_official_ones_do_n
         fractions = []
         for seed in range(8):
             T = augmentation_poses(jax.random.key(seed), depth, config)
-            (_, _, hit, _, _), _ = augmented_views(image, depth, T, Ks, config)
+            hit = augmented_views(image, depth, T, Ks, config).hit
             fractions.append(float(jnp.mean(hit)))
         return float(np.mean(fractions))
 

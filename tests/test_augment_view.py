@@ -42,7 +42,7 @@ def test_matches_numpy_opencv_pipeline():
     expected = np.where(hit[..., None] > 0, splat, np.where(H3[..., None] > 0, painted, 0.0))
 
     out, out_depth, out_hit, out_H2, out_H3 = (
-        np.asarray(x) for x in jax.jit(augment_view)(image, depth, T_aug, K)
+        np.asarray(x) for x in jax.jit(augment_view)(image, depth, T_aug, K)[:5]
     )
     np.testing.assert_array_equal(out_hit, hit)
     np.testing.assert_array_equal(out_H2, H2)
@@ -60,7 +60,7 @@ class FillerVariantsTest(chex.TestCase):
         T_aug = params_to_pose(jnp.array([0.0, 4.5, 0.0, 0.1, 0.0, 0.4]))
         for filler in ("telea", "diffuse"):
             fn = self.variant(functools.partial(augment_view, filler=filler, dilation=3, radius=3))
-            out, _, hit, H2, H3 = (np.asarray(x) for x in fn(image, depth, T_aug, K))
+            out, _, hit, H2, H3 = (np.asarray(x) for x in fn(image, depth, T_aug, K)[:5])
             splat = np.asarray(forward_warp(image, depth, T_aug, K)[0])
             np.testing.assert_array_equal(out[hit > 0], splat[hit > 0])
             np.testing.assert_array_equal(out[H2 == 0], 0.0)
@@ -93,7 +93,7 @@ def test_direction_inverse_warp_of_the_augmented_view_gives_back_the_frame():
     shift = 3
     T_aug = np.eye(4, dtype=np.float32)
     T_aug[0, 3] = -shift * 8.0 / K[0, 0]  # camera moves right: content shifts left by 3 pixels
-    augmented, _, hit, _, _ = (np.asarray(x) for x in augment_view(image, depth, T_aug, K))
+    augmented, _, hit, _, _ = (np.asarray(x) for x in augment_view(image, depth, T_aug, K)[:5])
     np.testing.assert_array_equal(hit[:, : n - shift], 1.0)
     np.testing.assert_array_equal(augmented[:, : n - shift], image[:, shift:])
     back, valid, _, _ = (np.asarray(x) for x in inverse_warp(augmented, depth, T_aug, K))
@@ -138,7 +138,7 @@ def test_direction_on_the_synthetic_world():
     """The same with a general 6-DoF T_aug on the synthetic street (bilinear, so up to texture)."""
     T_aug = np.asarray(params_to_pose(jnp.asarray(AUG_PARAMS[1], jnp.float32)))
     image, depth, K, _, _ = _moved_rendering(6, T_aug)
-    augmented, _, hit, _, _ = (np.asarray(x) for x in jax.jit(augment_view)(image, depth, T_aug, K))
+    augmented, _, hit, _, _ = (np.asarray(x) for x in jax.jit(augment_view)(image, depth, T_aug, K)[:5])
     errors = {}
     for name, T in (("T_aug", T_aug), ("inv(T_aug)", np.asarray(invert(T_aug)))):
         back, valid, _, _ = (np.asarray(x) for x in inverse_warp(augmented, depth, T, K))
@@ -151,7 +151,7 @@ def test_direction_on_the_synthetic_world():
 def test_augmented_view_matches_rendering_from_the_moved_camera(frame, params):
     T_aug = np.asarray(params_to_pose(jnp.asarray(params, jnp.float32)))
     image, depth, K, moved, moved_depth = _moved_rendering(frame, T_aug)
-    out, out_depth, hit, _, _ = (np.asarray(x) for x in jax.jit(augment_view)(image, depth, T_aug, K))
+    out, out_depth, hit, _, _ = (np.asarray(x) for x in jax.jit(augment_view)(image, depth, T_aug, K)[:5])
     hits = hit > 0
     assert hits.mean() > 0.8
     error = np.abs(out - moved).max(-1)[hits]
@@ -175,7 +175,7 @@ def test_fillers_against_the_true_rendering():
         image, depth, K, moved, _ = _moved_rendering(frame, T_aug)
         for filler in ("telea", "diffuse"):
             out, _, hit, _, H3 = (
-                np.asarray(x) for x in jax.jit(functools.partial(augment_view, filler=filler))(image, depth, T_aug, K)
+                np.asarray(x) for x in jax.jit(functools.partial(augment_view, filler=filler))(image, depth, T_aug, K)[:5]
             )
             fill = H3 > 0
             assert fill.sum() > 50

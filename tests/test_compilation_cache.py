@@ -39,7 +39,7 @@ SCRIPT = textwrap.dedent("""
 
     @jax.jit
     def kernels(image, hit, fill, coords):
-        return telea_fill(image, hit, fill) + bilinear_sample(image, coords)
+        return telea_fill(image, hit, fill).image + bilinear_sample(image, coords)
 
     def plus_one(x):
         return np.asarray(x) + 1.0

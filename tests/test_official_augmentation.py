@@ -307,7 +307,7 @@ def test_augmented_view_matches_img_aug2(padding):
         view = jax.jit(functools.partial(
             augment.augment_view, filler="diffuse", collision_mask=True, dilation=4,
             padding=padding, noise_key=noise_key))
-        out, out_depth, hit, dilated, fill = (np.asarray(x) for x in view(image, depth, T, K))
+        out, out_depth, hit, dilated, fill = (np.asarray(x) for x in view(image, depth, T, K)[:5])
         _, _, plain_hit = (np.asarray(x) for x in forward_warp(image, depth, T, K))
     np.testing.assert_array_equal(plain_hit, valid[..., 0])  # the same splat
     collided = (1 - (collision == valid))[..., 0]
@@ -342,7 +342,7 @@ def test_sharpened_view_matches_sharp_then_img_aug2():
         H1, H2, H3 = np_official_masks(valid, collision)
         view = jax.jit(functools.partial(augment.augment_view, filler="diffuse", sharpen=True,
                                          collision_mask=True, dilation=4))
-        out, _, hit, dilated, fill = (np.asarray(x) for x in view(image, depth, T, K))
+        out, _, hit, dilated, fill = (np.asarray(x) for x in view(image, depth, T, K)[:5])
         _, _, unsharpened = (np.asarray(x) for x in forward_warp(image, depth, T, K))
     assert (unsharpened != valid[..., 0]).sum() > 20  # sharpening moves the splat
     np.testing.assert_array_equal(hit, H1)
@@ -527,7 +527,7 @@ def test_augmentation_loss_inverse_chain_sums_both_chains():
     loss, terms = jax.jit(lambda *a: augment.augmentation_loss(nets, 0.0, -2.5, *a, key, config, **options))(
         image, depth, K)
     T_aug = augment.augmentation_poses(key, depth, config)
-    (aug, *_), _ = augment.augmented_views(image, depth, T_aug, K, config, augment.padding_keys(key, 2))
+    aug = augment.augmented_views(image, depth, T_aug, K, config, augment.padding_keys(key, 2)).image
     forward, _ = augment.supervised_pose_loss(
         refine_poses(nets, image, aug, depth, K), T_aug, 0.0, -2.5, **options)
     inverse, _ = augment.supervised_pose_loss(

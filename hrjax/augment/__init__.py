@@ -15,6 +15,7 @@ device. docs/performance.md has the measurements.
 """
 
 from hrjax.augment.holes import (
+    TeleaFill,
     collision_free_hits,
     compose_fill,
     diffuse_fill,
@@ -50,10 +51,13 @@ from hrjax.augment.sampling import (
 )
 from hrjax.augment.sharpen import disparity_edges, nearest_fill, sharpen_depth, sobel_magnitude
 from hrjax.augment.term import augment_start_step, augmentation_gate, augmentation_term, example_keys
-from hrjax.augment.view import augment_view, augment_view_timed
+from hrjax.augment.view import AugmentedView, ViewOptions, augment_view, augment_view_timed
 from hrjax.choices import FILLERS
 
 __all__ = [
+    "AugmentedView",
+    "TeleaFill",
+    "ViewOptions",
     "FILLERS",
     "collision_free_hits",
     "disparity_edges",

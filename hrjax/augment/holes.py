@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import time
+from typing import NamedTuple
 
 import cv2
 import jax
@@ -30,7 +31,6 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from hrjax.kernels.host_callback import host_callback
-
 
 
 def _window_reduce(x: jax.Array, size: int, op, pad_value) -> jax.Array:
@@ -187,7 +187,6 @@ def telea_inpaint_host(
 
 
 @functools.cache
-@functools.cache
 def _telea_host(radius: int):
     # One host function per radius: host_callback keeps one trampoline per function and names
     # it, so a cached train step finds the same function in the next process.
@@ -197,17 +196,19 @@ def _telea_host(radius: int):
     return host
 
 
-def telea_fill_timed(
-    image: ArrayLike, hit: ArrayLike, fill: ArrayLike, radius: int = 3
-) -> tuple[jax.Array, jax.Array]:
-    """Telea fill of one (H, W, C) image inside JAX; also returns the host time in ms (scalar).
+class TeleaFill(NamedTuple):
+    image: jax.Array  # (H, W, C) hits unchanged, H3 Telea-filled, 0 elsewhere
+    telea_ms: jax.Array  # () float32 host milliseconds of the inpainting, no gradient
+
+
+def telea_fill(image: ArrayLike, hit: ArrayLike, fill: ArrayLike, radius: int = 3) -> TeleaFill:
+    """Telea fill of one (H, W, C) image inside JAX, and the host time it took.
 
     A host callback (``hrjax.kernels.host_callback``: ``jax.pure_callback`` except on CPU, where
     pure_callback deadlocks a program on several devices) with ``vmap_method="broadcast_all"``:
     under vmap the host gets the whole batch in one call, and under shard_map each shard calls
-    it on its own examples. The
-    inputs are stop_gradient'ed (the fill carries no gradient); hit pixels keep their float
-    colours exactly, only H3 pixels take the uint8 Telea values.
+    it on its own examples. The inputs are stop_gradient'ed (the fill carries no gradient); hit
+    pixels keep their float colours exactly, only H3 pixels take the uint8 Telea values.
     """
     image = jax.lax.stop_gradient(jnp.asarray(image))
     hit = jax.lax.stop_gradient(jnp.asarray(hit, image.dtype))
@@ -219,9 +220,7 @@ def telea_fill_timed(
     painted, elapsed_ms = host_callback(_telea_host(radius), shapes, image, hit, fill,
                                         name=f"hrjax.augment.telea_inpaint_host(radius={radius})")
     filled = compose_fill(image, hit, fill, painted.astype(image.dtype))
-    return filled, jax.lax.stop_gradient(elapsed_ms)
+    return TeleaFill(filled, jax.lax.stop_gradient(elapsed_ms))
 
 
-def telea_fill(image: ArrayLike, hit: ArrayLike, fill: ArrayLike, radius: int = 3) -> jax.Array:
-    """(H, W, C) image with its H3 pixels Telea-inpainted (see ``telea_fill_timed``)."""
-    return telea_fill_timed(image, hit, fill, radius)[0]
+telea_fill_timed = telea_fill  # the old name: it returned the same (image, milliseconds) pair

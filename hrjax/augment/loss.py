@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 from collections.abc import Sequence
 
 import jax
@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from hrjax.augment.sampling import matrix_to_euler, negated_pose, sample_pose
-from hrjax.augment.view import augment_view_timed
+from hrjax.augment.view import AugmentedView, ViewOptions, augment_view
 from hrjax.choices import ROTATION_DISTANCES, TRANSLATION_DISTANCES
 from hrjax.config import AugmentConfig
 from hrjax.geometry import invert, matrix_to_quaternion
@@ -156,16 +156,8 @@ def augmentation_poses(key: jax.Array, depth: ArrayLike, config: AugmentConfig) 
 
 
 def view_options(config: AugmentConfig) -> dict:
-    """The keyword arguments of ``augment_view_timed`` that ``config`` selects (no noise key)."""
-    return dict(
-        dilation=4 if config.dilation_4x4 else config.dilation,
-        radius=config.inpaint_radius,
-        filler=config.filler,
-        sharpen=config.sharpen_depth,
-        sharpen_radius=config.sharpen_radius,
-        collision_mask=config.collision_mask,
-        padding=config.padding,
-    )
+    """The fields of ``ViewOptions.from_config(config)`` as keywords (its old form)."""
+    return dataclasses.asdict(ViewOptions.from_config(config))
 
 
 def padding_keys(key: jax.Array, batch_size: int) -> jax.Array:
@@ -184,18 +176,20 @@ def augmented_views(
     K: ArrayLike,
     config: AugmentConfig,
     noise_keys: jax.Array | None = None,
-) -> tuple[tuple[jax.Array, ...], jax.Array]:
-    """Batched ``augment_view`` as ``config`` says: ((image, depth, H', H2, H3), host ms (B,)).
+) -> AugmentedView:
+    """Batched ``augment_view`` with the ``ViewOptions`` of ``config``: every field gains a
+    leading (B,) axis (``telea_ms`` (B,): each example's host time).
 
     ``noise_keys``: (B,) keys of the padding noise, needed with ``config.padding="gauss"``.
     """
-    fn = functools.partial(augment_view_timed, **view_options(config))
+    options = ViewOptions.from_config(config)
     depth = jax.lax.stop_gradient(depth)
-    if config.padding == "gauss":
+    if options.padding == "gauss":
         if noise_keys is None:
             raise ValueError("augment.padding='gauss' needs noise_keys")
-        return jax.vmap(lambda *a: fn(*a[:4], noise_key=a[4]))(image, depth, T_aug, K, noise_keys)
-    return jax.vmap(fn)(image, depth, T_aug, K)
+        return jax.vmap(lambda i, d, T, k, n: augment_view(i, d, T, k, options, noise_key=n))(
+            image, depth, T_aug, K, noise_keys)
+    return jax.vmap(lambda i, d, T, k: augment_view(i, d, T, k, options))(image, depth, T_aug, K)
 
 
 def inverse_label(T_aug: ArrayLike, mode: str = "exact") -> jax.Array:
@@ -254,10 +248,8 @@ def augmentation_loss(
     K = jnp.asarray(K, image.dtype)
     T_aug = augmentation_poses(key, depth, augment_config)
     noise_keys = padding_keys(key, image.shape[0]) if augment_config.padding == "gauss" else None
-    (aug_image, _, hit, _, fill), elapsed_ms = augmented_views(
-        image, depth, T_aug, K, augment_config, noise_keys
-    )
-    aug_image = jax.lax.stop_gradient(aug_image)
+    view = augmented_views(image, depth, T_aug, K, augment_config, noise_keys)
+    aug_image = jax.lax.stop_gradient(view.image)
     poses = refine_poses(pose_nets, image, aug_image, depth, K, order=order)
     distances = dict(translation_distance=translation_distance, rotation_distance=rotation_distance)
     loss, terms = supervised_pose_loss(poses, T_aug, w_t, w_q, **distances)
@@ -273,8 +265,8 @@ def augmentation_loss(
                       if k.startswith("aug/m")})
         terms["aug/inv/total"] = loss_inverse
         terms["aug/total"] = loss
-    terms["aug/hit_fraction"] = jnp.mean(hit)
-    terms["aug/fill_fraction"] = jnp.mean(fill)
+    terms["aug/hit_fraction"] = jnp.mean(view.hit)
+    terms["aug/fill_fraction"] = jnp.mean(view.fill)
     if augment_config.filler == "telea":
-        terms["aug/telea_ms"] = jax.lax.stop_gradient(jnp.sum(elapsed_ms))
+        terms["aug/telea_ms"] = jax.lax.stop_gradient(jnp.sum(view.telea_ms))
     return loss, terms

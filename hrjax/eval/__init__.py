@@ -4,6 +4,8 @@ depth: Eigen-split depth metrics (Monodepth2). odometry: KITTI t_rel / r_rel, AT
 kitti-odom-eval's alignments, and the SfMLearner 5-frame ATE; trajectory_metrics for drives of any length. trajectory_io: KITTI pose files.
 depth_io: KITTI 16-bit depth PNGs, gt_depths.npz, saved predictions. velodyne: ground-truth
 depth from velodyne scans. plots: figures (imported on its own, it loads matplotlib).
+Imported on their own as well: heldout (a run's held-out set and its evaluator, which runs the
+networks: JAX) and demo_report (the demo's report).
 """
 
 from hrjax.eval.depth import (

@@ -25,7 +25,7 @@ import numpy as np
 
 from hrjax.config import Config
 from hrjax.data import make_frame_reader, read_depth
-from hrjax.data.synthetic.worlds import TEST_SEED_OFFSET, ensure_test_drive
+from hrjax.data.synthetic.worlds import TEST_SEED_OFFSET, ensure_test_drive  # noqa: F401 -- its old path
 from hrjax.errors import HrjaxError
 from hrjax.eval.depth import METRIC_NAMES, evaluate_depth_pairs
 from hrjax.eval.depth_io import load_gt_depths

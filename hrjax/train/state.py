@@ -15,7 +15,7 @@ from flax import nnx, struct
 
 from hrjax.config import Config, ModelConfig, OptimConfig
 from hrjax.errors import HrjaxError
-from hrjax.model_factory import DATA_AXIS, build_model, pretrained_path, without_pretrained
+from hrjax.model_factory import DATA_AXIS, build_model, pretrained_path, without_pretrained  # noqa: F401 -- old paths
 from hrjax.models import load_pretrained_encoders
 
 
