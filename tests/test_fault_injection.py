@@ -71,15 +71,17 @@ def test_kill_9_at_random_moments_leaves_the_result_of_an_uninterrupted_run(tmp_
 
 
 def test_a_truncated_newest_checkpoint_resumes_from_the_one_before(tmp_path, straight, cache):
+    """The finished straight run with its last checkpoint damaged: the resume falls back to the
+    one before, trains the last interval again and ends where the straight run ended."""
     workdir = tmp_path / "run"
-    first = train(workdir, cache, steps=2 * EVERY)
-    assert first.returncode == 0, first.stderr[-2000:]
-    meta = workdir / "checkpoints" / str(2 * EVERY) / "meta" / "metadata"
+    shutil.copytree(straight, workdir)
+    meta = workdir / "checkpoints" / str(STEPS) / "meta" / "metadata"
     meta.write_bytes(meta.read_bytes()[:50])
-    second = train(workdir, cache)
-    assert second.returncode == 0, second.stderr[-2000:]
-    assert f"checkpoint {2 * EVERY} does not restore" in second.stderr
-    assert f"resuming from step {EVERY}" in second.stderr
+    resumed = train(workdir, cache)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"checkpoint {STEPS} does not restore" in resumed.stderr
+    assert f"resuming from step {STEPS - EVERY}" in resumed.stderr
+    assert [m["step"] for m in metrics(workdir)] == list(range(1, STEPS + 1))
     assert soak_kills.compare_final(workdir, straight, STEPS)["bit_identical"]
 
 
