@@ -214,14 +214,11 @@ def validate(config: Config) -> Config:
         fail("model.width", "must be positive")
     if not 1 <= config.loss.num_scales <= 4:
         fail("loss.num_scales", "must be 1..4")
-    if not 0.0 <= config.loss.l1_weight <= 1.0:
-        fail("loss.l1_weight", "must lie in [0, 1]")
+    for key in ("loss.l1_weight", "augment.probability", "augment.start_fraction"):
+        if not 0.0 <= get_value(config, key) <= 1.0:
+            fail(key, "must lie in [0, 1]")
     if config.loss.min_mask_elements < 0:
         fail("loss.min_mask_elements", "must be non-negative (0 = no threshold)")
-    if not 0.0 <= config.augment.probability <= 1.0:
-        fail("augment.probability", "must lie in [0, 1]")
-    if not 0.0 <= config.augment.start_fraction <= 1.0:
-        fail("augment.start_fraction", "must lie in [0, 1]")
     if config.train.eval_every < 0:
         fail("train.eval_every", "must be non-negative (0 = no held-out evaluation)")
     if config.data.max_skipped < 0:
