@@ -322,6 +322,17 @@ def test_non_finite_steps_in_a_row_stop_the_run_pointing_at_the_cause(tmp_path):
         assert checkpointer.latest_step() is not None  # saved at exit, as at any failure
 
 
+def test_the_count_of_non_finite_steps_in_a_row_survives_a_resume(tmp_path):
+    # Two non-finite steps, then a resume: the third in a row stops the run at step 3, as a
+    # straight run does (a count started afresh would stop at step 5).
+    run(tiny_config(2, max_nonfinite_in_a_row=3), tmp_path, NaNPairs(range(64)))
+    with Checkpointer(tmp_path) as checkpointer:
+        assert checkpointer.read_meta(2)["nonfinite_in_a_row"] == 2
+    with pytest.raises(HrjaxError) as info:
+        run(tiny_config(20, max_nonfinite_in_a_row=3), tmp_path, NaNPairs(range(64)))
+    assert str(info.value).startswith("steps 1-3: 3 steps in a row had a non-finite loss")
+
+
 # --- predict on a folder with an unreadable frame -------------------------------------------
 
 def frame_folder(tmp_path, count=6, corrupt=3):

@@ -4,7 +4,8 @@ A checkpoint in a work directory (``hrjax.workdir`` has the whole layout):
 ```
 DIR/checkpoints/<step>/state the TrainState as a flat dict {"params.depth_net...": array}
 DIR/checkpoints/<step>/meta  JSON: step, data_position, config, structure {key: [shape, dtype]},
-                             code_version {hrjax, git}, unreadable_examples [[index, reason]]
+                             code_version {hrjax, git}, unreadable_examples [[index, reason]],
+                             nonfinite_in_a_row
 ```
 The flat, dotted keys make a checkpoint readable without hrjax and let a restore compare the
 stored structure with the config's before touching any array, so a checkpoint of another model
@@ -164,11 +165,13 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def save(self, state, *, data_position: int, config: Config, unreadable_examples=()) -> bool:
+    def save(self, state, *, data_position: int, config: Config, unreadable_examples=(),
+             nonfinite_in_a_row: int = 0) -> bool:
         """Saves ``state`` at ``int(state.step)``; returns False when that step is already saved.
 
         ``unreadable_examples``: [(source index, reason)] the data stream skipped so far, so a
-        resume skips (and counts) the same ones."""
+        resume skips (and counts) the same ones; ``nonfinite_in_a_row``: the non-finite steps in
+        a row that end at this step, so a resume counts on from them."""
         step = int(state.step)
         if step in self._manager.all_steps():
             return False
@@ -181,6 +184,7 @@ class Checkpointer:
             "structure": structure(state),
             "code_version": code_version(),
             "unreadable_examples": [[int(i), str(reason)] for i, reason in unreadable_examples],
+            "nonfinite_in_a_row": int(nonfinite_in_a_row),
         }
         self._manager.save(
             step,

@@ -115,10 +115,10 @@ class NonfiniteGuard:
     then, so the check does not wait for the step just dispatched.
     """
 
-    def __init__(self, config: Config):
+    def __init__(self, config: Config, in_a_row: int = 0):
         self.limit = int(config.train.max_nonfinite_in_a_row)
         self.learning_rate = config.optim.learning_rate
-        self.in_a_row = 0
+        self.in_a_row = in_a_row  # a resumed run continues the count its checkpoint recorded
         self._pending = None  # (step, metrics) not checked yet
 
     def push(self, step: int, metrics) -> None:
@@ -183,15 +183,19 @@ class Saver:
     """The checkpoint action, and the save at exit of a step not saved yet."""
 
     def __init__(self, checkpointer: ckpt.Checkpointer, config: Config, batches: BatchIterator,
-                 position: int, start: int):
+                 position: int, start: int, guard: NonfiniteGuard):
         self.checkpointer, self.config, self.batches = checkpointer, config, batches
-        self.position, self.start = position, start
+        self.position, self.start, self.guard = position, start, guard
         self.saved_step = start  # the start is a checkpoint, or reproducible from the seed
 
     def save(self, state, step: int) -> None:
+        # The count of non-finite steps in a row up to this step (the save waits for the step
+        # anyway), so that a resume stops where a straight run would.
+        self.guard.flush()
         # One batch per step, so the data position follows from the step.
         self.checkpointer.save(state, data_position=self.position + step - self.start, config=self.config,
-                               unreadable_examples=sorted(self.batches.unreadable.items()))
+                               unreadable_examples=sorted(self.batches.unreadable.items()),
+                               nonfinite_in_a_row=self.guard.in_a_row)
         self.saved_step = step
 
     def __call__(self, done: StepDone) -> None:
@@ -204,6 +208,7 @@ class _Begun(NamedTuple):
     resumed_from: int | None
     position: int  # batches the data stream had produced
     unreadable: list  # [(source index, reason)] skipped before
+    nonfinite_in_a_row: int  # non-finite steps in a row up to the start
 
 
 def _begin(config: Config, optimizer, model_fn, checkpointer: ckpt.Checkpointer, mesh, chief: bool) -> _Begun:
@@ -211,7 +216,7 @@ def _begin(config: Config, optimizer, model_fn, checkpointer: ckpt.Checkpointer,
     if checkpointer.latest_step() is None:
         graphdef, state = create_train_state(config, optimizer, model=None if model_fn is None else model_fn())
         # A fresh state is computed on the host and replicated over the mesh.
-        return _Begun(graphdef, dist.replicate(jax.device_get(state), mesh), None, 0, [])
+        return _Begun(graphdef, dist.replicate(jax.device_get(state), mesh), None, 0, [], 0)
     # Shapes only: the checkpoint provides every value (no initialisation to pay for).
     graphdef, template = abstract_train_state(config, optimizer, model_fn=model_fn)
     state, meta = checkpointer.restore_newest(template, config, sharding=dist.replicated(mesh))
@@ -225,7 +230,8 @@ def _begin(config: Config, optimizer, model_fn, checkpointer: ckpt.Checkpointer,
         if unreadable:
             print(f"hrjax train: {len(unreadable)} unreadable example(s) found before step {resumed_from} "
                   f"are skipped again (e.g. {unreadable[0][1]})", file=sys.stderr, flush=True)
-    return _Begun(graphdef, state, resumed_from, int(meta["data_position"]), unreadable)
+    return _Begun(graphdef, state, resumed_from, int(meta["data_position"]), unreadable,
+                  int(meta.get("nonfinite_in_a_row", 0)))
 
 
 def _open_checkpointer(workdir: Path, config: Config, async_save: bool) -> ckpt.Checkpointer:
@@ -351,9 +357,10 @@ def train(
                               flip=config.data.flip, shard=(jax.process_index(), jax.process_count()),
                               max_skipped=config.data.max_skipped, known_unreadable=begun.unreadable)
             )
+            guard = NonfiniteGuard(config, begun.nonfinite_in_a_row)
             state, step, last = _run_steps(
                 config, begun, global_step, batches, mesh, clock, metrics_log, evaluation,
-                Saver(checkpointer, config, batches, begun.position, start), stack,
+                Saver(checkpointer, config, batches, begun.position, start, guard), stack,
                 progress=progress and chief, max_seconds=max_seconds, manage_host_memory=manage_host_memory,
             )
 
@@ -373,7 +380,7 @@ def _run_steps(config: Config, begun: _Begun, global_step, batches: BatchIterato
     start, total = int(begun.state.step), int(config.train.num_steps)
     budget_start = clock()  # the budget includes the compilation
     deadline = None if max_seconds is None else budget_start + max_seconds
-    steps = _Steps(begun.state, start, global_step, batches, mesh, NonfiniteGuard(config))
+    steps = _Steps(begun.state, start, global_step, batches, mesh, saver.guard)
     steps.compile(manage_host_memory)
     bar = stack.enter_context(ProgressBar(start, total, max_seconds, budget_start, clock=clock)) if progress else None
     evaluations = [] if evaluation is None else evaluation.records
