@@ -13,6 +13,7 @@ fixed size, so each function compiles once. Monocular depth and translation are 
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -36,7 +37,9 @@ def load_predictor(workdir: str | Path, *, step: int | None = None, batch_size: 
     """The model of a work directory's newest checkpoint (or ``step``), in eval mode.
 
     The config comes from DIR/config.json unless given; a checkpoint whose arrays do not match
-    that config's model is an HrjaxError naming the work directory and what differs.
+    that config's model is an HrjaxError naming the work directory and what differs. A newest
+    checkpoint that does not restore is reported on stderr and the next older one used (the
+    folder is left as it is: a trainer may own it); an explicit ``step`` has no fallback.
     """
     workdir = Path(workdir).absolute()
     config = read_run_config(workdir) if config is None else config
@@ -51,7 +54,12 @@ def load_predictor(workdir: str | Path, *, step: int | None = None, batch_size: 
                 f"{workdir}: no checkpoint at step {step} (have {', '.join(map(str, checkpointer.all_steps()))})"
             )
         _, template = abstract_train_state(config)
-        state, meta = checkpointer.restore(template, config, step=step)
+        if step is None:
+            state, meta = checkpointer.restore_newest(
+                template, config, set_aside=False,
+                log=lambda line: print(f"hrjax: {line}", file=sys.stderr, flush=True))
+        else:
+            state, meta = checkpointer.restore(template, config, step=step)
     finally:
         checkpointer.close()
     # Eval-mode BatchNorm uses the running statistics: no collective axis is needed here.

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import shutil
 
+import jax
 import numpy as np
 import pytest
 from conftest import TRAINED_RUN_STEPS, trained_run_config
@@ -61,6 +62,27 @@ def test_restores_params_and_statistics_bit_identically(workdir, predictor):
     _, initial = create_train_state(config)
     initial = flatten_state(initial.params)
     assert any(not np.array_equal(np.asarray(initial[k]), final_state[f"params/{k}"]) for k in initial)
+
+
+@pytest.mark.integration
+def test_a_damaged_newest_checkpoint_falls_back_and_is_left_in_place(workdir, predictor, tmp_path, capsys):
+    path, _, _ = workdir
+    copy = tmp_path / "run"
+    shutil.copytree(path, copy)
+    newer = copy / "checkpoints" / str(TRAINED_RUN_STEPS + 1)
+    shutil.copytree(copy / "checkpoints" / str(TRAINED_RUN_STEPS), newer)  # a newest one...
+    (newer / "meta" / "metadata").write_bytes(b'{"step": ')  # ...whose metadata is cut short
+    capsys.readouterr()
+    fallback = load_predictor(copy, batch_size=4)
+    err = capsys.readouterr().err
+    assert fallback.step == TRAINED_RUN_STEPS
+    assert f"checkpoint {TRAINED_RUN_STEPS + 1} does not restore" in err and "trying the next older one" in err
+    assert (newer / "meta" / "metadata").is_file() and not (copy / "damaged_checkpoints").exists()  # a reader
+    _, params, _ = nnx.split(fallback.model, nnx.Param, nnx.BatchStat)
+    _, expected, _ = nnx.split(predictor.model, nnx.Param, nnx.BatchStat)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(expected)))
+    with pytest.raises(HrjaxError):  # an explicit step has no fallback
+        load_predictor(copy, step=TRAINED_RUN_STEPS + 1)
 
 
 @pytest.mark.integration

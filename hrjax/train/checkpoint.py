@@ -262,16 +262,17 @@ class Checkpointer:
         )
         return unflatten_state(template, restored["state"]), restored["meta"]
 
-    def restore_newest(self, template, config: Config, *, sharding=None, log=None):
+    def restore_newest(self, template, config: Config, *, sharding=None, log=None, set_aside: bool = True):
         """(state, meta) of the newest checkpoint that restores, older ones tried in turn.
 
         A checkpoint that does not restore (a truncated or missing file, unreadable metadata,
-        arrays that do not match its own record) is reported through ``log`` in one line and
-        moved to DIR/damaged_checkpoints/, so that the run saves that step again and the kept
-        count holds. A checkpoint of another model (``check_compatible``) is the user's error and
-        is raised at once. When none restores: HrjaxError listing what was tried.
+        arrays that do not match its own record) is reported through ``log`` in one line and,
+        with ``set_aside`` (the trainer), moved to DIR/damaged_checkpoints/, so that the run
+        saves that step again and the kept count holds; a reader (``hrjax predict``) leaves the
+        folder as it is. A checkpoint of another model (``check_compatible``) is the user's
+        error and is raised at once. When none restores: HrjaxError listing what was tried.
         """
-        log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        log = log or (lambda line: print(f"hrjax train: {line}", file=sys.stderr, flush=True))
         tried = []
         for step in sorted(self.all_steps(), reverse=True):
             try:
@@ -281,8 +282,9 @@ class Checkpointer:
             except Exception as err:  # Orbax raises many types for a damaged folder
                 reason = _reason(err)
                 tried.append(f"{step} ({reason})")
-                log(f"hrjax train: checkpoint {step} does not restore ({reason}); trying the next older one")
-                self._set_aside(step)
+                log(f"checkpoint {step} does not restore ({reason}); trying the next older one")
+                if set_aside:
+                    self._set_aside(step)
         raise HrjaxError(
             f"work directory {self.workdir}: no checkpoint restores (tried {'; '.join(tried)}); "
             f"the damaged ones are in {self.workdir / DAMAGED_DIR}"
