@@ -23,6 +23,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import soak_kills  # noqa: E402
 
+from hrjax.train.workdir_lock import LOCK_FILE, read_holder  # noqa: E402
+
 pytestmark = pytest.mark.integration
 
 STEPS = 12
@@ -89,8 +91,11 @@ def test_a_second_trainer_on_a_work_directory_is_refused(tmp_path, cache):
     workdir = tmp_path / "run"
     first = train(workdir, cache, steps=1000, wait=False)
     try:
+        # Once the first holds the work directory's lock (it takes it before its compile and
+        # keeps it to the end), a second must be refused; no step of the first has to run.
         deadline = time.monotonic() + 900
-        while soak_kills.logged_step(workdir) < 1 and first.poll() is None and time.monotonic() < deadline:
+        while (read_holder(workdir / LOCK_FILE).get("pid") != first.pid and first.poll() is None
+               and time.monotonic() < deadline):
             time.sleep(0.2)
         assert first.poll() is None, first.stderr.read()[-2000:]
         second = train(workdir, cache, steps=1000)
