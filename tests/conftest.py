@@ -13,7 +13,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_compilation_cache_dir() -> Path:
+def suite_compilation_cache() -> Path:
     """The compilation cache of this checkout's tests on this machine (outside the repository)."""
     from hrjax.compilation_cache import machine_tag
 
@@ -33,7 +33,7 @@ if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
 # is never touched (HRJAX_COMPILATION_CACHE=0: the commands leave JAX's setting as it is).
 # tests/test_compilation_cache.py runs its processes without it, in folders of their own.
 # Delete the folder to start cold; it holds a few MB per program.
-os.environ["JAX_COMPILATION_CACHE_DIR"] = str(test_compilation_cache_dir())
+os.environ["JAX_COMPILATION_CACHE_DIR"] = str(suite_compilation_cache())
 os.environ["HRJAX_COMPILATION_CACHE"] = "0"
 
 import jax  # noqa: E402
