@@ -285,10 +285,8 @@ class Checkpointer:
                 log(f"checkpoint {step} does not restore ({reason}); trying the next older one")
                 if set_aside:
                     self._set_aside(step)
-        raise HrjaxError(
-            f"work directory {self.workdir}: no checkpoint restores (tried {'; '.join(tried)}); "
-            f"the damaged ones are in {self.workdir / DAMAGED_DIR}"
-        )
+        where = f"; the damaged ones are in {self.workdir / DAMAGED_DIR}" if set_aside else ""
+        raise HrjaxError(f"work directory {self.workdir}: no checkpoint restores (tried {'; '.join(tried)}){where}")
 
     def _restore_checked(self, template, config: Config, step: int, sharding):
         meta = self.read_meta(step)
