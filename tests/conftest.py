@@ -168,10 +168,31 @@ ACCELERATOR_PATH_MODULES = {
 # kernels' FFI callback (jax.pure_callback deadlocks there; hrjax.kernels.host_callback).
 
 
+# The costliest modules, costliest first (from CI's --durations). pytest-xdist hands whole files
+# to its workers in collection order (`--dist loadfile --no-loadscope-reorder` in pyproject.toml):
+# the long ones start first and the short ones fill in at the end, instead of one worker running
+# a four-minute file while the other has finished. A module not listed keeps its place after these.
+COSTLIEST_MODULES = (
+    # integration tier
+    "test_training_processes", "test_fault_injection", "test_learning", "test_cli_predict",
+    "test_multidevice", "test_study", "test_compilation_cache", "test_stop_depth", "test_host_callback",
+    "test_inference", "test_demo",
+    # everyday tier
+    "test_official_augmentation", "test_objective", "test_inverse_warp", "test_augment_loss",
+    "test_refinement", "test_models", "test_official_reduction", "test_train_step", "test_jax_util",
+)
+
+
+def _module_name(item) -> str:
+    return item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else ""
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in ACCELERATOR_PATH_MODULES:
+        if _module_name(item) in ACCELERATOR_PATH_MODULES:
             item.add_marker(pytest.mark.accelerator_path)
+    rank = {name: i for i, name in enumerate(COSTLIEST_MODULES)}
+    items.sort(key=lambda item: rank.get(_module_name(item), len(rank)))  # stable: a module's own order stays
 
 
 def pytest_report_header(config):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -58,6 +59,12 @@ SCRIPT = textwrap.dedent("""
 
 
 def _run(tmp_path, **env):
+    """The script in a process whose hrjax cache is ``tmp_path/cache``: JAX's cache starts empty
+    there, and the C++ kernels this test run built are copied in rather than built again."""
+    library = loader.build()
+    (tmp_path / "cache").mkdir(exist_ok=True)
+    if not (tmp_path / "cache" / library.name).exists():
+        shutil.copy2(library, tmp_path / "cache" / library.name)
     environ = dict(os.environ, HRJAX_CACHE_DIR=str(tmp_path / "cache"), HRJAX_COMPILATION_CACHE="1",
                    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     environ.update(env)

@@ -55,8 +55,15 @@ def train(workdir, cache, *extra, steps=STEPS, wait=True):
     return subprocess.run(command, timeout=1800, **kwargs)
 
 
-def metrics(workdir) -> list[dict]:
-    return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+def metrics(workdir, killed: bool = False) -> list[dict]:
+    """metrics.jsonl's rows; ``killed``: the writer was killed, its last line may be cut short."""
+    lines = (workdir / "metrics.jsonl").read_text().splitlines()
+    if killed and lines:
+        try:
+            json.loads(lines[-1])
+        except ValueError:
+            lines = lines[:-1]
+    return [json.loads(line) for line in lines]
 
 
 def test_kill_9_at_random_moments_leaves_the_result_of_an_uninterrupted_run(tmp_path, straight, cache):
@@ -87,8 +94,14 @@ def test_a_truncated_newest_checkpoint_resumes_from_the_one_before(tmp_path, str
     assert soak_kills.compare_final(workdir, straight, STEPS)["bit_identical"]
 
 
-def test_a_second_trainer_on_a_work_directory_is_refused(tmp_path, cache):
+def test_a_second_trainer_is_refused_and_a_corrupt_png_is_skipped_and_counted(tmp_path, straight, cache):
+    """One trainer on a world with a corrupt training frame (one process serves both faults): a
+    second trainer on its work directory is refused while it trains, and it skips the frame with
+    a warning naming it, counts it and trains on."""
     workdir = tmp_path / "run"
+    shutil.copytree(straight / "synthetic", workdir / "synthetic")
+    frame = sorted((workdir / "synthetic" / "sequences" / "00" / "image_2").glob("*.png"))[4]
+    frame.write_bytes(frame.read_bytes()[:200])
     first = train(workdir, cache, steps=1000, wait=False)
     try:
         # Once the first holds the work directory's lock (it takes it before its compile and
@@ -103,21 +116,16 @@ def test_a_second_trainer_on_a_work_directory_is_refused(tmp_path, cache):
         err = second.stderr.strip().splitlines()
         assert err[-1].startswith("hrjax train: error: work directory") and f"pid {first.pid}" in err[-1]
         assert first.poll() is None  # the first one trains on
+        # Six steps pass every one of the world's frames through the loader at least once.
+        while soak_kills.logged_step(workdir) < 6 and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert first.poll() is None, first.stderr.read()[-2000:]
     finally:
         first.kill()
-        first.wait()
-
-
-def test_a_corrupt_png_in_the_training_frames_is_skipped_and_counted(tmp_path, straight, cache):
-    workdir = tmp_path / "run"
-    shutil.copytree(straight / "synthetic", workdir / "synthetic")
-    frame = sorted((workdir / "synthetic" / "sequences" / "00" / "image_2").glob("*.png"))[4]
-    frame.write_bytes(frame.read_bytes()[:200])
-    result = train(workdir, cache, steps=6)
-    assert result.returncode == 0, result.stderr[-2000:]
-    warnings = [line for line in result.stderr.splitlines() if "skipping example" in line]
+        _, stderr = first.communicate()
+    warnings = [line for line in stderr.splitlines() if "skipping example" in line]
     assert warnings and all(frame.name in line for line in warnings)
-    lines = metrics(workdir)
+    lines = [m for m in metrics(workdir, killed=True) if m["step"] <= 6]
     assert lines[-1]["data/skipped"] >= 1 and [m["step"] for m in lines] == list(range(1, 7))
 
 

@@ -3,19 +3,19 @@ saves, the code version, the work directory lock, unreadable frames and non-fini
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import socket
 import subprocess
 import sys
-import time
+import threading
 
 import numpy as np
 import pytest
 
 from _train_fixtures import RandomPairs, TinyNet, tiny_loss
 from hrjax.config import Config, DataConfig, TrainConfig
+from hrjax.data.pipeline import BatchIterator
 from hrjax.errors import HrjaxError
 from hrjax.train.checkpoint import DAMAGED_DIR, Checkpointer, code_version, code_version_warning
 from hrjax.train.loop import train
@@ -260,6 +260,89 @@ def test_more_unreadable_examples_than_allowed_stop_with_one_line():
     message = str(info.value)
     assert "more than data.max_skipped=2 unreadable examples (3" in message and ".png" in message
     assert "\n" not in message
+
+
+class ThreadHosts:
+    """Two hosts' BatchIterators in two threads with the ``exchange`` of
+    ``distributed.unreadable_exchange``, its all-gather replaced by a barrier over shared slots."""
+
+    def __init__(self, source, batch_size, seed, max_skipped, capacity):
+        from hrjax.train.distributed import merge_unreadable
+
+        self.barrier = threading.Barrier(2)
+        self.slots = np.full((2, capacity), -1, np.int64)
+        self.iterators = []
+        for host in range(2):
+            def exchange(local, host=host):
+                indices = sorted(local)[:capacity]
+                self.barrier.wait()
+                self.slots[host] = -1
+                self.slots[host, :len(indices)] = indices
+                self.barrier.wait()
+                gathered = self.slots.copy()
+                self.barrier.wait()
+                return merge_unreadable(local, gathered)
+
+            self.iterators.append(BatchIterator(source, batch_size, seed=seed, flip=False, shard=(host, 2),
+                                                max_skipped=max_skipped, warn=lambda line: None,
+                                                exchange=exchange))
+
+    def run(self, batches):
+        """{host: [(skipped after each batch) ..., or the error that stopped it]}"""
+        out = {0: [], 1: []}
+
+        def host_loop(host):
+            try:
+                for _ in range(batches):
+                    next(self.iterators[host])
+                    out[host].append(self.iterators[host].skipped)
+            except HrjaxError as err:
+                out[host].append(err)
+            finally:
+                self.iterators[host].close()
+
+        threads = [threading.Thread(target=host_loop, args=(h,)) for h in (0, 1)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=60)
+        assert not any(t.is_alive() for t in threads), "a host was left waiting in the exchange"
+        return out
+
+
+def test_several_hosts_count_and_stop_on_the_union_of_their_unreadable_examples():
+    """Each host meets its own unreadable examples; the count is the run's on every host, and the
+    budget stops both at the same batch although neither alone exceeds it."""
+    bad = {1, 4, 6}  # seed 0: each host meets two of them in four batches
+    single = BatchIterator(CodedSource(8, bad=bad), 4, seed=0, flip=False, max_skipped=10, warn=lambda line: None)
+    expected = []
+    with single:
+        for _ in range(4):
+            next(single)
+            expected.append(single.skipped)
+    alone = []  # each host's own count, without the exchange: short of the run's
+    for host in (0, 1):
+        with BatchIterator(CodedSource(8, bad=bad), 4, seed=0, flip=False, shard=(host, 2), max_skipped=10,
+                           warn=lambda line: None) as it:
+            for _ in range(4):
+                next(it)
+            alone.append(it.skipped)
+    assert expected[-1] == len(bad) and max(alone) < len(bad), (expected, alone)
+    counts = ThreadHosts(CodedSource(8, bad=bad), 4, seed=0, max_skipped=10, capacity=11).run(4)
+    assert counts[0] == counts[1] == expected
+
+    stopped = ThreadHosts(CodedSource(8, bad=bad), 4, seed=0, max_skipped=2, capacity=3).run(4)
+    assert isinstance(stopped[0][-1], HrjaxError) and isinstance(stopped[1][-1], HrjaxError)
+    assert len(stopped[0]) == len(stopped[1])  # the same batch
+    assert "more than data.max_skipped=2 unreadable examples (3" in str(stopped[0][-1])
+
+
+def test_merge_unreadable_keeps_this_hosts_reasons_and_adds_the_others():
+    from hrjax.train.distributed import FOUND_BY_ANOTHER_HOST, merge_unreadable
+
+    merged = merge_unreadable({5: "frame_5.png"}, np.array([[5, -1, -1], [2, 7, -1]]))
+    assert merged == {5: "frame_5.png", 2: FOUND_BY_ANOTHER_HOST, 7: FOUND_BY_ANOTHER_HOST}
+    assert merge_unreadable({}, np.full((2, 3), -1)) == {}
 
 
 def test_training_skips_unreadable_frames_and_resumes_bit_identically(tmp_path, capsys):

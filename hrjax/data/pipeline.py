@@ -58,6 +58,10 @@ class BatchIterator:
         next index that loads, with one warning naming the file (``warn``, default stderr); more
         than ``max_skipped`` distinct unreadable examples is an HrjaxError.
       known_unreadable: (index, reason) pairs found earlier (a checkpoint's), skipped at once.
+      exchange: several hosts: ``exchange(unreadable)`` returns the union of every host's
+        {index: reason} (a collective: each host calls it once per batch, in step). The count,
+        the checkpointed set and the ``max_skipped`` stop are then the run's, not this host's,
+        so every host stops at the same batch instead of one leaving the others in a collective.
 
     ``.position`` counts the batches yielded so far (including the resume offset). Call
     ``close()`` (or use it as a context manager) to stop the threads.
@@ -67,7 +71,8 @@ class BatchIterator:
                  num_threads: int = 2, flip: bool = True, prefetch: int = 2,
                  shard: tuple[int, int] = (0, 1), max_skipped: int | None = None,
                  known_unreadable: Iterable[tuple[int, str]] = (),
-                 warn: Callable[[str], None] | None = None):
+                 warn: Callable[[str], None] | None = None,
+                 exchange: Callable[[dict[int, str]], dict[int, str]] | None = None):
         if batch_size < 1:
             raise HrjaxError(f"batch_size must be positive, got {batch_size}")
         index, count = (int(x) for x in shard)
@@ -94,6 +99,7 @@ class BatchIterator:
         self._seen = dict(self.unreadable)
         self._seen_lock = threading.Lock()
         self._warn = warn or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._exchange = exchange
         self._pool = ThreadPoolExecutor(max(1, int(num_threads)), thread_name_prefix="hrjax-data")
         self._closed = False
 
@@ -146,6 +152,13 @@ class BatchIterator:
             if index not in self.unreadable:
                 self.unreadable[index] = reason
                 self._warn(f"hrjax: warning: skipping example {index}: {reason}")
+
+    def _check_budget(self) -> None:
+        """With ``exchange``, first the union of the hosts' unreadable examples."""
+        if self._exchange is not None:
+            self.unreadable = dict(self._exchange(dict(self.unreadable)))
+            with self._seen_lock:
+                self._seen.update(self.unreadable)
         if self.max_skipped is not None and len(self.unreadable) > self.max_skipped:
             last = list(self.unreadable.values())[-1]
             raise HrjaxError(
@@ -170,6 +183,7 @@ class BatchIterator:
             loaded = [f.result() for f in futures]
             for _, met in loaded:
                 self._take(met)
+            self._check_budget()
         except BaseException:
             # Keep the stream a function of the position: the failed batch comes next again.
             for pending in self._pending:

@@ -139,3 +139,32 @@ def replicate(tree, mesh):
         return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
 
     return jax.tree.map(place, tree)
+
+
+FOUND_BY_ANOTHER_HOST = "unreadable (found by another host)"
+
+
+def merge_unreadable(local: Mapping[int, str], gathered: np.ndarray) -> dict[int, str]:
+    """The union of ``local`` {index: reason} and every host's indices in ``gathered``
+    ((hosts, capacity) int64, -1 padded); an index another host found gets a generic reason."""
+    union = dict(local)
+    for index in np.unique(gathered[gathered >= 0]):
+        union.setdefault(int(index), FOUND_BY_ANOTHER_HOST)
+    return union
+
+
+def unreadable_exchange(capacity: int):
+    """``exchange`` for ``BatchIterator``: the union of the hosts' unreadable examples, through
+    one all-gather per batch of ``capacity`` indices per host (``max_skipped + 1`` is enough: a
+    host with more already exceeds the budget, and the union then does too)."""
+    from jax.experimental import multihost_utils
+
+    def exchange(local: Mapping[int, str]) -> dict[int, str]:
+        mine = np.full((capacity,), -1, np.int64)
+        indices = sorted(local)[:capacity]
+        mine[:len(indices)] = indices
+        # int32 on the wire: JAX's default without x64; a dataset index fits it
+        gathered = np.asarray(multihost_utils.process_allgather(mine.astype(np.int32)))
+        return merge_unreadable(local, gathered.reshape(-1, capacity).astype(np.int64))
+
+    return exchange

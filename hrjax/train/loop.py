@@ -355,7 +355,9 @@ def train(
                 BatchIterator(source, config.train.batch_size, seed=config.train.seed,
                               position=begun.position, num_threads=config.data.num_threads,
                               flip=config.data.flip, shard=(jax.process_index(), jax.process_count()),
-                              max_skipped=config.data.max_skipped, known_unreadable=begun.unreadable)
+                              max_skipped=config.data.max_skipped, known_unreadable=begun.unreadable,
+                              exchange=(dist.unreadable_exchange(config.data.max_skipped + 1)
+                                        if jax.process_count() > 1 else None))
             )
             guard = NonfiniteGuard(config, begun.nonfinite_in_a_row)
             state, step, last = _run_steps(
