@@ -16,6 +16,8 @@ INVERSE_LABELS = ("exact", "negated")
 TRANSLATION_UNITS = ("relative", "absolute")
 POSENET_BATCHNORMS = ("batch", "running", "batch_no_update")
 DATASETS = ("kitti_raw", "kitti_odom", "folder", "synthetic")
+# optim.schedule: the rate over the elapsed fraction of the run's budget (hrjax.train.state)
+LR_SCHEDULES = ("constant", "cosine", "linear")
 
 # config key -> its choices (the order of hrjax.config.validate's checks)
 CHOICES = {
@@ -34,4 +36,5 @@ CHOICES = {
     "augment.translation_units": TRANSLATION_UNITS,
     "augment.posenet_batchnorm": POSENET_BATCHNORMS,
     "data.dataset": DATASETS,
+    "optim.schedule": LR_SCHEDULES,
 }

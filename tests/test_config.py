@@ -155,11 +155,36 @@ def test_bad_overrides_name_the_key(override, fragment):
     ("train.checkpoint_every=0", "train.checkpoint_every"),
     ("train.keep_checkpoints=0", "train.keep_checkpoints"),
     ("optim.learning_rate=0", "optim.learning_rate"),
+    ("optim.schedule=exponential", "optim.schedule"),
+    ("optim.final_fraction=1.5", "optim.final_fraction"),
+    ("optim.final_fraction=-0.1", "optim.final_fraction"),
 ])
 def test_invalid_values_are_rejected_naming_the_key(override, key):
     with pytest.raises(HrjaxError) as info:
         apply_overrides(Config(name="probe"), [override])
     assert key in str(info.value) and "'probe'" in str(info.value)
+
+
+def test_the_schedule_choices_and_its_clash_with_the_step_decay_are_one_line_errors():
+    with pytest.raises(HrjaxError) as info:
+        apply_overrides(Config(name="probe"), ["optim.schedule=exponential"])
+    assert "expected one of constant, cosine, linear" in str(info.value)
+    for schedule in ("cosine", "linear"):
+        with pytest.raises(HrjaxError) as info:
+            apply_overrides(Config(name="probe"), ["optim.decay_steps=100", f"optim.schedule={schedule}"])
+        message = str(info.value)
+        assert "optim.decay_steps" in message and "optim.schedule" in message and "\n" not in message
+    # each alone is fine, and so is warm-up with a schedule
+    apply_overrides(Config(), ["optim.decay_steps=100"])
+    config = apply_overrides(Config(), ["optim.schedule=cosine", "optim.final_fraction=0.1", "optim.warmup_steps=10"])
+    assert (config.optim.schedule, config.optim.final_fraction) == ("cosine", 0.1)
+
+
+def test_a_config_json_from_before_the_schedule_reads_as_constant():
+    data = to_dict(Config())
+    for key in ("schedule", "final_fraction"):
+        del data["optim"][key]
+    assert from_dict(data).optim == Config().optim and Config().optim.schedule == "constant"
 
 
 def test_replace_and_section_replace_validate():

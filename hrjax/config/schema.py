@@ -161,6 +161,12 @@ class OptimConfig:
     decay_steps: int = 0  # step decay every this many steps; 0 = constant rate
     decay_factor: float = 0.1
     warmup_steps: int = 0  # linear warm-up from 0 over this many updates; 0 = none
+    # The rate over the elapsed fraction p of the run's budget (the larger of updates applied /
+    # train.num_steps and, under a time budget, training seconds / max_seconds): "constant";
+    # "cosine" lr * (f + (1 - f) (1 + cos(pi p)) / 2); "linear" lr * (1 - (1 - f) p), where
+    # f = final_fraction is the rate at the end of the budget as a fraction of learning_rate.
+    schedule: str = "constant"
+    final_fraction: float = 0.0
     clip_grad_norm: float = 0.0  # clip the global gradient norm to this; 0 = no clipping
 
 
@@ -246,6 +252,12 @@ def validate(config: Config) -> Config:
         fail("optim.learning_rate", "must be positive")
     if config.optim.warmup_steps < 0:
         fail("optim.warmup_steps", "must be non-negative")
+    if not 0.0 <= config.optim.final_fraction <= 1.0:
+        fail("optim.final_fraction", "must lie in [0, 1]")
+    if config.optim.decay_steps > 0 and config.optim.schedule != "constant":
+        fail("optim.decay_steps", f"is {config.optim.decay_steps} with optim.schedule "
+             f"{config.optim.schedule!r}: the step decay and a budget schedule do not combine "
+             "(set optim.decay_steps=0 or optim.schedule=constant)")
     if config.optim.clip_grad_norm < 0:
         fail("optim.clip_grad_norm", "must be non-negative (0 = no clipping)")
     return config

@@ -13,6 +13,7 @@ def get_config():
         augment=AugmentConfig(enabled=True),
         data=DataConfig(dataset="synthetic", height=64, width=192, synthetic_sequences=4,
                         synthetic_frames=60),
-        optim=OptimConfig(learning_rate=5e-4),
+        # `--set optim.schedule=cosine` anneals the rate over train.num_steps (benchmarks/lr_schedule.py).
+        optim=OptimConfig(learning_rate=5e-4, schedule="constant"),
         train=TrainConfig(batch_size=4, num_steps=1000, log_every=10, checkpoint_every=250),
     )

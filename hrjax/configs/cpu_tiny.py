@@ -1,6 +1,6 @@
 """A minutes-long CPU run: quarter-width networks at 64x192 on the synthetic world (demo, tests)."""
 
-from hrjax.config import AugmentConfig, Config, DataConfig, ModelConfig, TrainConfig
+from hrjax.config import AugmentConfig, Config, DataConfig, ModelConfig, OptimConfig, TrainConfig
 
 
 def get_config():
@@ -11,5 +11,8 @@ def get_config():
         augment=AugmentConfig(enabled=True),
         data=DataConfig(dataset="synthetic", height=64, width=192, synthetic_sequences=4,
                         synthetic_frames=60),
+        # The demo's rate is hrjax demo's DEMO_OVERRIDES. `--set optim.schedule=cosine` anneals it
+        # over the run's budget (--steps or --minutes); benchmarks/lr_schedule.py compares the two.
+        optim=OptimConfig(schedule="constant"),
         train=TrainConfig(batch_size=4, num_steps=2000, log_every=10, checkpoint_every=200),
     )

@@ -12,7 +12,8 @@ skipped and counted (``data/skipped``, at most ``data.max_skipped``); a non-fini
 nothing and is counted (``train/skipped_steps``), ``train.max_nonfinite_in_a_row`` of them stop.
 
 Time: one ``TrainClock`` that stands still during held-out evaluations; the time budget
-(``max_seconds``), the logged steps per second and the progress bar all read it.
+(``max_seconds``), the logged steps per second, the progress bar and the time part of the
+learning-rate schedule's budget fraction (``optim.schedule``, ``budget_time_fraction``) all read it.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from hrjax.model_factory import pretrained_warning
 from hrjax.train import checkpoint as ckpt
 from hrjax.train import distributed as dist
 from hrjax.train.reporting import MetricsLog, ProgressBar, host_metrics, postfix, step_record
-from hrjax.train.state import abstract_train_state, create_train_state, make_optimizer
+from hrjax.train.state import abstract_train_state, create_train_state, make_lr_scale, make_optimizer
 from hrjax.train.step import make_global_step, make_train_step
 from hrjax.train.workdir_lock import hold_workdir
 from hrjax.workdir import METRICS_FILE, last_logged_loss  # noqa: F401 -- old paths
@@ -68,22 +69,46 @@ class TrainResult:
 
 
 class TrainClock:
-    """Seconds of training: ``clock()`` reads wall time that stands still while ``paused()``."""
+    """Seconds of training: ``clock()`` reads wall time (``now``) that stands still while ``paused()``."""
 
-    def __init__(self):
-        self.start = time.perf_counter()
+    def __init__(self, now: Callable[[], float] = time.perf_counter):
+        self._now = now
+        self.start = now()
         self._paused = 0.0
 
     def __call__(self) -> float:
-        return time.perf_counter() - self._paused
+        return self._now() - self._paused
 
     @contextlib.contextmanager
     def paused(self) -> Iterator[None]:
-        began = time.perf_counter()
+        began = self._now()
         try:
             yield
         finally:
-            self._paused += time.perf_counter() - began
+            self._paused += self._now() - began
+
+
+def budget_time_fraction(elapsed: float, max_seconds: float | None) -> np.float32:
+    """The time part of the schedule's budget fraction: ``elapsed / max_seconds`` clipped to
+    [0, 1], 0 without a time budget (a float32, the step's input type, so it compiles once)."""
+    if max_seconds is None:
+        return np.float32(0.0)
+    return np.float32(min(max(elapsed / max(max_seconds, 1e-9), 0.0), 1.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeBudget:
+    """The time budget of one ``train`` call on its clock: ``seconds`` from ``start``, or none."""
+
+    clock: TrainClock
+    start: float
+    seconds: float | None
+
+    def spent(self) -> bool:
+        return self.seconds is not None and self.clock() >= self.start + self.seconds
+
+    def fraction(self) -> np.float32:
+        return budget_time_fraction(self.clock() - self.start, self.seconds)
 
 
 class StepDone(NamedTuple):
@@ -245,7 +270,7 @@ def _open_checkpointer(workdir: Path, config: Config, async_save: bool) -> ckpt.
 
 
 class _Steps:
-    """Runs steps until ``total`` or the clock's ``deadline``, fetching each batch while the
+    """Runs steps until ``total`` or until the time budget is spent, fetching each batch while the
     step before runs; ``state`` and ``step`` are always those of the last completed step."""
 
     def __init__(self, state, step: int, global_step, batches: BatchIterator, mesh, guard: NonfiniteGuard):
@@ -262,16 +287,17 @@ class _Steps:
         freed, so resident memory does not creep up from step to step."""
         if manage_host_memory:
             xla_options.map_large_allocations()
-        self.global_step.lower(self.state, self.pending[0]).compile()  # the calls below reuse it
+        self.global_step.lower(self.state, self.pending[0], np.float32(0.0)).compile()  # the calls below reuse it
         if manage_host_memory:
             xla_options.release_host_heap()
 
-    def run(self, total: int, clock: TrainClock, deadline: float | None, actions: list[Every],
-            logger: StepLogger, bar: ProgressBar | None) -> None:
-        while self.step < total and (deadline is None or clock() < deadline):
+    def run(self, total: int, budget: TimeBudget, actions: list[Every], logger: StepLogger,
+            bar: ProgressBar | None) -> None:
+        while self.step < total and not budget.spent():
             batch, data_skipped = self.pending.pop(), self.skipped_by_step.pop()
-            state, metrics = self.global_step(self.state, batch)  # dispatched: runs while the
-            self.state, self.step = state, self.step + 1  # next batch is decoded and copied below
+            # dispatched: runs while the next batch is decoded and copied below
+            state, metrics = self.global_step(self.state, batch, budget.fraction())
+            self.state, self.step = state, self.step + 1
             if self.step < total:
                 waited = time.perf_counter()
                 local = next(self.batches)
@@ -281,7 +307,7 @@ class _Steps:
             self.guard.push(self.step, metrics)  # checks the previous step's flag
             if bar is not None:
                 bar.step(self.step)
-            last = self.step == total or (deadline is not None and clock() >= deadline)
+            last = self.step == total or budget.spent()
             done = StepDone(self.state, self.step, metrics, data_skipped)
             for every in actions:
                 if every.due(self.step, last):
@@ -302,6 +328,7 @@ def train(
     async_checkpoints: bool = True,
     max_seconds: float | None = None,
     manage_host_memory: bool = False,
+    clock: TrainClock | None = None,
 ) -> TrainResult:
     """Trains ``config`` in ``workdir`` until step ``config.train.num_steps``.
 
@@ -314,10 +341,12 @@ def train(
       progress: show a tqdm bar (loss, steps per second) on stderr.
       max_seconds: a time budget for the steps (the step's compilation included, held-out
         evaluations not): training stops after the step that exceeds it and checkpoints as at
-        any exit.
+        any exit. The learning-rate schedule (``optim.schedule``) anneals over the larger of the
+        steps' and this budget's elapsed fractions; a resumed call starts a budget of its own.
       manage_host_memory: tune glibc's allocator for the process (``xla_options``: blocks of
         1 MiB and more mapped on their own, the compiler's freed heap returned before step 1).
         Process-wide, so off for library callers; ``hrjax train`` and ``hrjax demo`` turn it on.
+      clock: the training clock (default: a ``TrainClock`` on ``time.perf_counter``).
     """
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -338,14 +367,15 @@ def train(
         stack.callback(checkpointer.close)
         begun = _begin(config, optimizer, model_fn, checkpointer, mesh, chief)
         global_step = make_global_step(make_train_step(config, begun.graphdef, loss_fn=loss_fn,
-                                                       optimizer=optimizer), mesh)
+                                                       optimizer=optimizer), mesh,
+                                       lr_scale=make_lr_scale(config))
         if chief:
             workdir_files.write_config(workdir, config)
         source = build_source(config, workdir) if source is None else source
         start = int(begun.state.step)
         metrics_log = stack.enter_context(MetricsLog(workdir, resume_step=start, enabled=chief))
         evaluator = make_evaluator(config, workdir) if chief else None
-        clock = TrainClock()
+        clock = TrainClock() if clock is None else clock
         evaluation = None if evaluator is None else Evaluation(evaluator, metrics_log, clock)
         if evaluation is not None and start == 0 and total > 0:
             evaluation(StepDone(begun.state, 0, {}, 0))  # the untrained model: where the curves start
@@ -379,7 +409,7 @@ def _run_steps(config: Config, begun: _Begun, global_step, batches: BatchIterato
     closed with ``stack``."""
     start, total = int(begun.state.step), int(config.train.num_steps)
     budget_start = clock()  # the budget includes the compilation
-    deadline = None if max_seconds is None else budget_start + max_seconds
+    budget = TimeBudget(clock, budget_start, max_seconds)
     steps = _Steps(begun.state, start, global_step, batches, mesh, saver.guard)
     steps.compile(manage_host_memory)
     bar = stack.enter_context(ProgressBar(start, total, max_seconds, budget_start, clock=clock)) if progress else None
@@ -396,7 +426,7 @@ def _run_steps(config: Config, begun: _Begun, global_step, batches: BatchIterato
     actions.append(Every(config.train.checkpoint_every, saver))
     finished = False
     try:
-        steps.run(total, clock, deadline, actions, logger, bar)
+        steps.run(total, budget, actions, logger, bar)
         finished = True
     finally:
         # Nothing lost on a crash or Ctrl-C: the state of the last completed step is saved.

@@ -6,13 +6,16 @@ the train step; the state holds only arrays, so it can be jitted, sharded and ch
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx, struct
+from jax.typing import ArrayLike
 
+from hrjax.choices import LR_SCHEDULES
 from hrjax.config import Config, ModelConfig, OptimConfig
 from hrjax.errors import HrjaxError
 from hrjax.model_factory import DATA_AXIS, build_model, pretrained_path, without_pretrained  # noqa: F401 -- old paths
@@ -57,11 +60,57 @@ def make_schedule(optim_config: OptimConfig) -> optax.Schedule:
     return schedule
 
 
+def budget_fraction(updates: ArrayLike, num_steps: int, time_fraction: ArrayLike = 0.0) -> jax.Array:
+    """p, the elapsed fraction of the run's budget: the larger of ``updates / num_steps`` and
+    ``time_fraction`` (training seconds / the time budget; 0 without one), clipped to [0, 1]."""
+    by_steps = jnp.asarray(updates, jnp.float32) / jnp.float32(max(num_steps, 1))
+    return jnp.clip(jnp.maximum(by_steps, jnp.asarray(time_fraction, jnp.float32)), 0.0, 1.0)
+
+
+def schedule_scale(optim_config: OptimConfig, fraction: ArrayLike) -> jax.Array:
+    """The multiplier of ``learning_rate`` at budget fraction p (clipped to [0, 1]) under
+    ``optim_config.schedule``: 1 for "constant"; "cosine" and "linear" go from 1 at p = 0 to
+    ``final_fraction`` at p = 1."""
+    if optim_config.schedule not in LR_SCHEDULES:
+        raise ValueError(f"schedule {optim_config.schedule!r} is not one of {LR_SCHEDULES}")
+    p = jnp.clip(jnp.asarray(fraction, jnp.float32), 0.0, 1.0)
+    final = jnp.float32(optim_config.final_fraction)
+    if optim_config.schedule == "cosine":
+        return final + (1.0 - final) * 0.5 * (1.0 + jnp.cos(jnp.pi * p))
+    if optim_config.schedule == "linear":
+        return 1.0 - (1.0 - final) * p
+    return jnp.ones_like(p)
+
+
+# lr_scale(state, time_fraction) -> () float32: the multiplier of the update of state's step
+LrScale = Callable[["TrainState", ArrayLike], jax.Array]
+
+
+def make_lr_scale(config: Config) -> LrScale | None:
+    """``lr_scale(state, time_fraction)``: ``schedule_scale`` for the update that the step of
+    ``state`` applies; None for the constant schedule (the step then multiplies nothing).
+
+    The step part of p counts the updates applied before this one (``state.step -
+    state.skipped``, which is optax's own counter), not wall time: a step-budgeted run is
+    deterministic and resumes bit for bit. Only ``time_fraction`` comes from the host.
+    """
+    if config.optim.schedule == "constant":
+        return None
+
+    def lr_scale(state: TrainState, time_fraction: ArrayLike) -> jax.Array:
+        p = budget_fraction(state.step - state.skipped, config.train.num_steps, time_fraction)
+        return schedule_scale(config.optim, p)
+
+    return lr_scale
+
+
 def make_optimizer(optim_config: OptimConfig) -> optax.GradientTransformation:
     """Adam (paper: lr 1e-4, betas 0.9 / 0.999) with the schedule of ``make_schedule``, after
     clipping the global gradient norm to ``clip_grad_norm`` when that is positive.
 
     The schedule counts applied updates (optax's own counter), so skipped steps do not advance it.
+    ``optim.schedule`` is not part of it: the train step multiplies the updates by
+    ``make_lr_scale``'s multiplier, which also sees the time budget.
     """
     adam = optax.adam(make_schedule(optim_config), b1=optim_config.b1, b2=optim_config.b2)
     if optim_config.clip_grad_norm > 0:
