@@ -18,6 +18,7 @@ sys.path.insert(0, str(BENCHMARKS))
 
 import ablation  # noqa: E402
 import ablation_levels  # noqa: E402
+import lr_schedule  # noqa: E402
 import stability  # noqa: E402
 import study  # noqa: E402
 
@@ -92,6 +93,38 @@ def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
 def ablation_main(args) -> int:
     return study.main(args, ablation.ROWS, description="test", base_config="cpu_test", base_overrides=[],
                       default_steps=2, default_seeds=(0,), default_out="unused", compare=ablation.COMPARE)
+
+
+def test_lr_schedule_rows_are_the_demo_at_each_schedule_and_budget(tmp_path):
+    rows = lr_schedule.make_rows(["constant", "cosine"], [1000, 3000])
+    assert list(rows) == ["constant_1000", "cosine_1000", "constant_3000", "cosine_3000"]
+    demo = load_config("cpu_tiny", lr_schedule.DEMO_OVERRIDES)
+    for name, row in rows.items():
+        config = load_config(lr_schedule.BASE_CONFIG, [*lr_schedule.DEMO_OVERRIDES,
+                                                      *study.world_overrides("synthetic", tmp_path), *row.overrides])
+        assert config.optim == dataclasses.replace(demo.optim, schedule=name.split("_")[0])
+        assert config.optim.learning_rate == 5e-4 and config.model == demo.model and config.augment == demo.augment
+        assert (config.data.height, config.data.width, config.model.num_pose_nets) == (64, 192, 2)
+
+
+def test_lr_schedule_table_pairs_the_schedules_by_seed_and_the_budgets_by_run():
+    def entry(schedule, steps, seed, abs_rel):
+        return {"row": f"{schedule}_{steps}", "seed": seed, "world": "synthetic", "steps": steps,
+                "depth": {"abs_rel": abs_rel}, "pose": {}}
+
+    finals = {("constant", 1000): [0.165, 0.170, 0.160], ("constant", 3000): [0.199, 0.180, 0.150],
+              ("cosine", 1000): [0.150, 0.160, 0.155], ("cosine", 3000): [0.140, 0.150, 0.150]}
+    results = [entry(s, n, seed, v) for (s, n), values in finals.items() for seed, v in enumerate(values)]
+    lines = lr_schedule.report(results, ["constant", "cosine"], [1000, 3000], [0, 1, 2]).splitlines()
+    assert ("| seed | constant 1000 | constant 3000 | cosine 1000 | cosine 3000 | constant 3000 - 1000 | "
+            "cosine 3000 - 1000 | cosine - constant @ 1000 | cosine - constant @ 3000 |") in lines
+    assert "| 0 | 0.1650 | 0.1990 | 0.1500 | 0.1400 | +0.0340 | -0.0100 | -0.0150 | -0.0590 |" in lines
+    assert "No late degradation (abs_rel at 3000 <= at 1000): `constant` 1/3 seeds, `cosine` 3/3 seeds." in lines
+    # cosine - constant at 1000: -0.015, -0.010, -0.005: -0.0100 +- 0.0029, t = -3.46 < 4.30
+    assert any(line.startswith("| 1000 | `cosine` | -0.0100 +- 0.0029 (t -3.46, 3/3) |") for line in lines)
+    # a seed without its runs yet is a row of dashes, not an error
+    partial = lr_schedule.report(results[:3], ["constant", "cosine"], [1000, 3000], [0, 1])
+    assert "| 1 | 0.1700 | - | - | - | - | - | - | - |" in partial.splitlines()
 
 
 def test_curve_markdown_takes_median_and_range_over_seeds_once_per_step():
