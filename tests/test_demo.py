@@ -17,9 +17,7 @@ from conftest import TRAINED_RUN_STEPS, TRAINED_RUN_TEST_FRAMES
 from hrjax.cli import main
 from hrjax.data import read_depth, read_poses
 from hrjax.eval import depth_metrics, mean_depth_metrics
-from hrjax.eval.heldout import DEPTH_KEYS, synthetic_test_root
-
-POSE_KEYS = ("ate", "rpe_trans", "rpe_rot", "snippet_ate")
+from hrjax.eval.heldout import DEPTH_KEYS, POSE_KEYS, synthetic_test_root
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +55,8 @@ def test_demo_writes_the_report(demo_run):
     assert [r["step"] for r in report["evaluations"]] == [0, 1, 2]
     assert report["evaluations"][0]["eval/abs_rel"] == pytest.approx(report["depth"]["untrained"]["abs_rel"])
     assert report["evaluations"][-1]["eval/abs_rel"] == pytest.approx(report["depth"]["trained"]["abs_rel"])
-    assert report["best"]["eval/abs_rel"] == min(r["eval/abs_rel"] for r in report["evaluations"])
-    assert "best: step" in text and "last: step 2" in text
+    assert report["lowest"]["eval/abs_rel"] == min(r["eval/abs_rel"] for r in report["evaluations"])
+    assert "lowest abs_rel: step" in text and "last: step 2" in text
     summary = report["summary"]
     assert summary["abs_rel_vs_untrained"] == pytest.approx(
         1 - report["depth"]["trained"]["abs_rel"] / report["depth"]["untrained"]["abs_rel"])

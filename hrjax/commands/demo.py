@@ -8,7 +8,7 @@
    zero-motion baseline, trains for --minutes (cpu_tiny: quarter-width networks, M = 2
    PoseNets, 6-DoF augmentation) and evaluates the trained model;
 3. writes DIR/report.md, DIR/report.json ({"depth": {"untrained", "trained", "baseline"},
-   "pose": {...}, "evaluations": [...], "best": {...}}), DIR/depth.png, DIR/trajectory.png,
+   "pose": {...}, "evaluations": [...], "lowest": {...}}), DIR/depth.png, DIR/trajectory.png,
    DIR/loss.png and DIR/eval.png (the held-out metrics every --eval-every steps of training).
 
 Depth: the Eigen-style protocol (Garg crop fractions, per-image median scaling, depth capped
@@ -177,7 +177,9 @@ def _run_in(workdir: Path, config, args: argparse.Namespace) -> int:
     report["summary"] = improvement(report)
     report["evaluations"] = evaluations
     if evaluations:
-        report["best"] = min(evaluations, key=lambda r: r["eval/abs_rel"])
+        # Measured on the test drive itself, so it is a diagnostic (a collapse shows as lowest <<
+        # last), never the reported model: that is the last one.
+        report["lowest"] = min(evaluations, key=lambda r: r["eval/abs_rel"])
 
     frames = _sample_indices(len(drive.images))
     viz.plot_depth_panel(

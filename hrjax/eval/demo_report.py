@@ -2,7 +2,7 @@
 
 ``report`` is the dict ``hrjax demo`` writes to report.json: ``{"depth": {model: metrics},
 "pose": {model: metrics}, "run": {...}, "summary": improvement(report), "evaluations": [...],
-"best": {...}}`` with the models of ``MODELS``.
+"lowest": {...}}`` with the models of ``MODELS``.
 """
 
 from __future__ import annotations
@@ -93,18 +93,20 @@ def markdown_report(report: dict) -> str:
 
 
 def _evaluation_lines(report: dict) -> list[str]:
-    """The best and the last held-out evaluation during training (a collapse shows as best << last)."""
+    """The lowest-error and the last held-out evaluation during training (a collapse shows as
+    lowest << last). Both are on the test drive, so the lowest is no model choice: the reported
+    model is the last."""
     evaluations = report.get("evaluations") or []
     if not evaluations:
         return []
-    best, last = report["best"], evaluations[-1]
+    lowest, last = report["lowest"], evaluations[-1]
 
     def line(name, r):
         return (f"{name}: step {r['step']}, abs_rel {fmt(r['eval/abs_rel'])}, a1 {fmt(r.get('eval/a1'))}, "
                 f"RPE {fmt(r.get('eval/rpe_trans'))} m / {fmt(r.get('eval/rpe_rot'))} deg")
 
-    return [f"Held-out evaluation during training ({len(evaluations)} evaluations): "
-            f"{line('best', best)}; {line('last', last)}.", ""]
+    return [f"Held-out evaluation during training ({len(evaluations)} evaluations, on the test drive; the "
+            f"model above is the last): {line('lowest abs_rel', lowest)}; {line('last', last)}.", ""]
 
 
 def print_summary(report: dict) -> None:
