@@ -256,14 +256,3 @@ def test_paper_configs_warn_when_trained_from_random_weights():
     assert pretrained_warning(load_config("cpu_tiny")) is None  # small configs are random by design
     assert pretrained_path(load_config("cpu_tiny", ["model.pretrained_encoder=none"]).model) == ""
     assert pretrained_path(load_config("cpu_tiny", ["model.pretrained_encoder=r18.npz"]).model) == "r18.npz"
-
-
-def test_train_prints_the_pretrained_warning(tmp_path, capsys):
-    from _train_fixtures import RandomPairs, TinyNet, tiny_loss
-
-    from hrjax.train.loop import train
-
-    config = load_config("paper_table3b_augmentation", ["train.num_steps=0", "train.batch_size=4"])
-    train(config, tmp_path, loss_fn=tiny_loss, model_fn=TinyNet, source=RandomPairs(), progress=False)
-    err = capsys.readouterr().err
-    assert "WARNING" in err and "RANDOM weights" in err and "tools/convert_resnet18.py" in err

@@ -60,3 +60,15 @@ def test_a_time_budget_shows_as_time_not_as_a_days_long_step_eta(capsys):
     assert "1000000" not in err
     seconds = float(last.split("|")[2].split("/")[0])
     assert 30.0 <= seconds < 31.9  # the compile time counts, the evaluation does not
+
+
+def test_train_prints_the_pretrained_warning(tmp_path, capsys):
+    from _train_fixtures import RandomPairs, TinyNet, tiny_loss
+
+    from hrjax.config import load_config
+    from hrjax.train.loop import train
+
+    config = load_config("paper_table3b_augmentation", ["train.num_steps=0", "train.batch_size=4"])
+    train(config, tmp_path, loss_fn=tiny_loss, model_fn=TinyNet, source=RandomPairs(), progress=False)
+    err = capsys.readouterr().err
+    assert "WARNING" in err and "RANDOM weights" in err and "tools/convert_resnet18.py" in err
