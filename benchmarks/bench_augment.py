@@ -17,28 +17,24 @@ from the default (6-DoF) config:
       the ratio is the cost of making the view in each arrangement.
 
 The steps use an ``HRModel`` with 2 PoseNets at ``--width`` (1.0 = ResNet18). Medians after
-warm-up, the variants of one table block timed round-robin.
+warm-up, the variants of one table block timed interleaved (``benchmarks.timing.interleaved``).
 
-    python benchmarks/bench_augment.py [--shapes 128x416 256x832] [--width 0.25] [--stat min] [--json FILE]
+    python -m benchmarks.bench_augment [--shapes 128x416 256x832] [--width 0.25] [--stat min] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
-import os
-import sys
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import Row, machine_summary, report  # noqa: E402
-
-from hrjax.augment import (  # noqa: E402
+from benchmarks.common import Row, report
+from benchmarks.timing import interleaved, machine
+from hrjax.augment import (
     augmented_views,
     compose_fill,
     hole_masks,
@@ -46,31 +42,18 @@ from hrjax.augment import (  # noqa: E402
     supervised_pose_loss,
     telea_inpaint_host,
 )
-from hrjax.config import AugmentConfig  # noqa: E402
-from hrjax.data import synthetic  # noqa: E402
-from hrjax.geometry import forward_warp  # noqa: E402
-from hrjax.refinement import refine_poses  # noqa: E402
+from hrjax.config import AugmentConfig
+from hrjax.data import synthetic
+from hrjax.geometry import forward_warp
+from hrjax.refinement import refine_poses
 
 BATCH = 4
 
 
-def time_interleaved(fns: dict, repeats: int, warmup: int = 2, stat: str = "median") -> dict[str, float]:
-    """Milliseconds per call of each ``fns[name]()``, timed round-robin so that every variant sees
+def time_variants(fns: dict, repeats: int, stat: str = "median") -> dict[str, float]:
+    """Milliseconds per call of each ``fns[name]()``, timed interleaved so that every variant sees
     the same machine load (this machine's cores are shared); ``stat`` is median or min."""
-    import statistics
-    import time
-
-    for fn in fns.values():
-        for _ in range(warmup):
-            jax.block_until_ready(fn())
-    times = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn())
-            times[name].append((time.perf_counter() - start) * 1e3)
-    pick = min if stat == "min" else statistics.median
-    return {name: pick(values) for name, values in times.items()}
+    return {name: t.stat(stat) for name, t in interleaved(fns, warmup=2, repeats=repeats).items()}
 
 
 def make_inputs(height: int, width: int, config: AugmentConfig, seed: int = 0):
@@ -134,7 +117,7 @@ def view_rows(shape_name, image, depth, K, T_aug, repeats, stat) -> list[Row]:
     _, _, fill = jax.vmap(hole_masks)(hit)
     splat, hit, fill = (np.asarray(x) for x in (splat, hit, fill))
     fns["host"] = lambda: telea_inpaint_host(splat, hit, fill, 3)
-    ms = time_interleaved(fns, repeats, stat=stat)
+    ms = time_variants(fns, repeats, stat)
     ref = ms["reference"]
     return [
         Row("views telea (callback in jit)", shape_name, ms["telea"], ref, reference="numpy+cv2"),
@@ -194,7 +177,7 @@ def step_rows(shape_name, image, depth, K, key, width, repeats, stat) -> list[Ro
     for name, config in (("telea", AugmentConfig(filler="telea")), ("diffuse", AugmentConfig(filler="diffuse"))):
         fn = jax.jit(jax.value_and_grad(functools.partial(one_jit_loss, config=config)))
         fns[name] = functools.partial(fn, params, image, K, key)
-    ms = time_interleaved(fns, repeats, stat=stat)
+    ms = time_variants(fns, repeats, stat)
     ref = ms["reference"]
     return [
         Row("step (a) telea callback in jit", shape_name, ms["telea"], ref, reference="loss stage alone"),
@@ -204,7 +187,7 @@ def step_rows(shape_name, image, depth, K, key, width, repeats, stat) -> list[Ro
 
 
 def run(shapes, repeats: int, width: float, steps: bool, stat: str = "median") -> list[Row]:
-    print(machine_summary())
+    print(machine())
     rows = []
     for height, width_px in shapes:
         shape_name = f"{BATCH}x{height}x{width_px}"

@@ -1,33 +1,26 @@
 """Where the first call of a train step goes: tracing, lowering, XLA's compilation, the first run;
 and what XLA compiler options do to the compile time and to the step time.
 
-    python benchmarks/bench_compile.py [--row demo] [--option KEY=VALUE ...] [--repeats 5]
+    python -m benchmarks.bench_compile [--row demo] [--option KEY=VALUE ...] [--repeats 5]
 
-The step is ``bench_train_step.py``'s (``demo``: ``cpu_tiny``, quarter-width networks at 64x192,
-M = 2 + augmentation). Each phase is timed once with ``time.perf_counter``; the lowered program's
-size is its count of StableHLO operations. Every ``--option`` (a comma-free KEY=VALUE, several
-separated by ``;``) compiles the same lowered program again with those options added to
-hrjax's; the compiled variants' steps are then timed interleaved, one call of each per round.
+The step is ``bench_train_step``'s (``demo``: ``cpu_tiny``, quarter-width networks at 64x192,
+M = 2 + augmentation). Each phase is timed once (``benchmarks.timing.once``); the lowered
+program's size is its count of StableHLO operations. Every ``--option`` (a comma-free KEY=VALUE,
+several separated by ``;``) compiles the same lowered program again with those options added to
+hrjax's; the compiled variants' steps are then timed interleaved, one call of each per round
+(``benchmarks.timing.interleaved``).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
-import time
 
-import jax
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from bench_networks import time_interleaved  # noqa: E402
-from bench_train_step import NAMED_ROWS  # noqa: E402
-from common import machine_summary  # noqa: E402
-
-from hrjax import xla_options  # noqa: E402
-from train_steps import HrjaxStep  # noqa: E402
+from benchmarks.bench_train_step import NAMED_ROWS
+from benchmarks.timing import interleaved, machine, once
+from benchmarks.train_steps import HrjaxStep
+from hrjax import xla_options
 
 
 def _value(text: str):
@@ -42,12 +35,6 @@ def parse_options(text: str) -> dict:
     return {key: _value(value) for key, value in (item.split("=", 1) for item in text.split(";") if item)}
 
 
-def timed(fn):
-    start = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - start
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--row", default="demo", choices=sorted(NAMED_ROWS))
@@ -55,17 +42,17 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     config, m, aug, h, w = NAMED_ROWS[args.row]
-    print(machine_summary(), f"| {args.row}: {config}, M = {m}, augmentation {aug}, {h}x{w}")
+    print(machine(), f"| {args.row}: {config}, M = {m}, augmentation {aug}, {h}x{w}")
     hr = HrjaxStep(m, aug, h, w, config=config)
-    traced, trace_s = timed(lambda: hr.step.trace(hr.state, hr.batch))
-    lowered, lower_s = timed(traced.lower)
+    traced, trace_s = once(lambda: hr.step.trace(hr.state, hr.batch))
+    lowered, lower_s = once(traced.lower)
     ops = len(re.findall(r"= stablehlo\.|stablehlo\.\w+\s*\(", lowered.as_text()))
     print(f"trace {trace_s:.1f} s, lower {lower_s:.1f} s, {ops} StableHLO operations")
     variants = [("hrjax", {})] + [(text, parse_options(text)) for text in args.option]
     compiled = []
     base = xla_options.compiler_options()
     for name, options in variants:
-        program, compile_s = timed(lambda: lowered.compile({**base, **options} or None))
+        program, compile_s = once(lambda: lowered.compile({**base, **options} or None))
         xla_options.release_host_heap()
         compiled.append(program)
         print(f"  {name}: compile {compile_s:.1f} s", flush=True)
@@ -77,9 +64,9 @@ def main(argv=None) -> int:
             return metrics["loss"]
         return run
 
-    _, first_s = timed(lambda: jax.block_until_ready(step(compiled[0])()))
+    _, first_s = once(step(compiled[0]))
     print(f"first run {first_s:.2f} s")
-    ms = time_interleaved([step(p) for p in compiled], warmup=1, repeats=args.repeats)
+    ms = [t.median_ms for t in interleaved([step(p) for p in compiled], warmup=1, repeats=args.repeats)]
     for (name, _), t in zip(variants, ms):
         print(f"  {name}: step {t:.0f} ms ({t / ms[0]:.2f}x hrjax's)")
     return 0

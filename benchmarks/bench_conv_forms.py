@@ -5,16 +5,16 @@ with ``--ynn``, lax's convolution in XLA's YNNPACK fusion (XLA's default, which 
 For each convolution of ``bench_convs.network_convs`` at the given size and network width, one
 jitted function computes the value and both gradients (``jax.vjp``, as a train step does),
 compiled with ``hrjax.xla_options``; the forms are timed interleaved, one call of each per
-round, and the table gives their medians, patches / lax, and the form ``use_patches`` picks.
-The totals weight each convolution by how often the networks use it.
+round (``benchmarks.timing.interleaved``), and the table gives their medians, patches / lax,
+and the form ``use_patches`` picks. The totals weight each convolution by how often the
+networks use it.
 
-    python benchmarks/bench_conv_forms.py [--height 64 --width 96 --net-width 1.0 --batch 4] [--ynn] [--taps]
+    python -m benchmarks.bench_conv_forms [--height 64 --width 96 --net-width 1.0 --batch 4] [--ynn] [--taps]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import jax
@@ -22,14 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from bench_convs import network_convs  # noqa: E402
-from bench_networks import time_interleaved  # noqa: E402
-from common import Row, machine_summary, report  # noqa: E402
-
-from hrjax import xla_options  # noqa: E402
-from hrjax.models.layers import patches_conv, use_patches  # noqa: E402
+from benchmarks.bench_convs import network_convs
+from benchmarks.common import Row, report
+from benchmarks.timing import interleaved, machine
+from hrjax import xla_options
+from hrjax.models.layers import patches_conv, use_patches
 
 
 def _lax(x, w, strides, padding):
@@ -78,7 +75,7 @@ def main(argv=None) -> int:
     parser.add_argument("--only", help="only the convolutions whose name contains this")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
-    print(machine_summary(), f"| {args.height}x{args.width}, width {args.net_width}, batch {args.batch}")
+    print(machine(), f"| {args.height}x{args.width}, width {args.net_width}, batch {args.batch}")
     rng = np.random.default_rng(0)
     rows, total = [], {"lax": 0.0, "patches": 0.0, "picked": 0.0, "ynn": 0.0, "taps": 0.0}
     print(f"{'convolution':26s} {'n':>2s} {'input':>20s} {'Co':>4s} {'k':>2s} {'s':>2s} | "
@@ -96,7 +93,8 @@ def main(argv=None) -> int:
             forms.append(value_and_grads(_lax, strides, padding, YNN_CONVS))
         if args.taps:
             forms.append(value_and_grads(taps_conv, strides, padding))
-        ms = time_interleaved([lambda f=f: f(x, w, dy) for f in forms], warmup=2, repeats=args.repeats)
+        ms = [t.median_ms for t in interleaved([lambda f=f: f(x, w, dy) for f in forms], warmup=2,
+                                               repeats=args.repeats)]
         picked = use_patches(shape, w.shape, strides, padding)
         total["lax"] += count * ms[0]
         total["patches"] += count * ms[1]

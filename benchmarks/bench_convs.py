@@ -10,17 +10,17 @@ shapes, the three parts are timed separately with
 * torch: ``F.conv2d`` and ``torch.nn.grad.conv2d_input`` / ``conv2d_weight`` when installed.
 
 Rows ``convs/<layer>/<part>`` have hrjax against torch; rows ``convs/ynn/<layer>/<part>`` the
-XLA default against torch. The totals weight each convolution by how often the networks use it.
-The stem's input gradient is never needed in training (its input is the image) but is listed.
+XLA default against torch. Per convolution and part, the three are timed interleaved
+(``benchmarks.timing.interleaved``). The totals weight each convolution by how often the
+networks use it. The stem's input gradient is never needed in training (its input is the image)
+but is listed.
 
-    python benchmarks/bench_convs.py [--height 128 --width 416 --batch 4] [--json FILE]
+    python -m benchmarks.bench_convs [--height 128 --width 416 --batch 4] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
-import math
-import os
 import sys
 
 import jax
@@ -28,11 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import Row, machine_summary, report, time_fn  # noqa: E402
-
-from hrjax import xla_options  # noqa: E402
+from benchmarks.common import Row, report
+from benchmarks.timing import interleaved, machine
+from hrjax import xla_options
 
 try:  # torch is optional
     import torch
@@ -94,21 +92,22 @@ def _conv(x, w, stride, pad):
     )
 
 
-def jax_parts(x, w, dy, stride, pad, options) -> dict[str, float]:
+PARTS = ("fwd", "dx", "dw")
+
+
+def jax_parts(x, w, dy, stride, pad, options) -> dict:
+    """{part: callable} of the forward, input gradient and kernel gradient, jitted with ``options``."""
     jit = lambda f: jax.jit(f, compiler_options=options or None)  # noqa: E731
     fwd = jit(lambda x, w: _conv(x, w, stride, pad))
     dx = jit(lambda x, w, dy: jax.vjp(lambda x: _conv(x, w, stride, pad), x)[1](dy)[0])
     dw = jit(lambda x, w, dy: jax.vjp(lambda w: _conv(x, w, stride, pad), w)[1](dy)[0])
-    return {
-        "fwd": time_fn(lambda: fwd(x, w), warmup=2, repeats=5).median_ms,
-        "dx": time_fn(lambda: dx(x, w, dy), warmup=2, repeats=5).median_ms,
-        "dw": time_fn(lambda: dw(x, w, dy), warmup=2, repeats=5).median_ms,
-    }
+    return {"fwd": lambda: fwd(x, w), "dx": lambda: dx(x, w, dy), "dw": lambda: dw(x, w, dy)}
 
 
-def torch_parts(x, w, dy, stride, pad) -> dict[str, float]:
+def torch_parts(x, w, dy, stride, pad) -> dict:
+    """{part: callable} of torch's ``F.conv2d`` and its two gradients; {part: None} without torch."""
     if torch is None:
-        return {"fwd": math.nan, "dx": math.nan, "dw": math.nan}
+        return dict.fromkeys(PARTS)
     xt = torch.from_numpy(np.asarray(x).transpose(0, 3, 1, 2).copy())
     wt = torch.from_numpy(np.asarray(w).transpose(3, 2, 0, 1).copy())
     dyt = torch.from_numpy(np.asarray(dy).transpose(0, 3, 1, 2).copy())
@@ -118,12 +117,21 @@ def torch_parts(x, w, dy, stride, pad) -> dict[str, float]:
             return F.conv2d(xt, wt, stride=stride, padding=pad)
 
     return {
-        "fwd": time_fn(fwd, warmup=2, repeats=5).median_ms,
-        "dx": time_fn(lambda: torch.nn.grad.conv2d_input(xt.shape, wt, dyt, stride=stride, padding=pad),
-                      warmup=2, repeats=5).median_ms,
-        "dw": time_fn(lambda: torch.nn.grad.conv2d_weight(xt, wt.shape, dyt, stride=stride, padding=pad),
-                      warmup=2, repeats=5).median_ms,
+        "fwd": fwd,
+        "dx": lambda: torch.nn.grad.conv2d_input(xt.shape, wt, dyt, stride=stride, padding=pad),
+        "dw": lambda: torch.nn.grad.conv2d_weight(xt, wt.shape, dyt, stride=stride, padding=pad),
     }
+
+
+def time_parts(*columns: dict | None) -> list[dict[str, float]]:
+    """Median ms of each part of each column ({part: callable or None}), the columns of one part
+    timed interleaved; a None column (or part) gives NaN."""
+    out = [{} for _ in columns]
+    for part in PARTS:
+        timings = interleaved([c[part] if c is not None else None for c in columns], warmup=2, repeats=5)
+        for column, timing in zip(out, timings):
+            column[part] = timing.median_ms
+    return out
 
 
 def main(argv=None) -> int:
@@ -135,7 +143,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
     args = parser.parse_args(argv)
     options = xla_options.compiler_options()
-    print(machine_summary(), f"| hrjax compiler options {options}")
+    print(machine(), f"| hrjax compiler options {options}")
     rng = np.random.default_rng(0)
     rows, totals = [], {}
     print(f"{'convolution':26s} {'n':>2s} {'input':>20s} {'Co':>4s} {'k':>2s} {'s':>2s} | part:"
@@ -144,9 +152,11 @@ def main(argv=None) -> int:
         x = jnp.asarray(rng.standard_normal(shape, np.float32))
         w = jnp.asarray(rng.standard_normal((k, k, shape[-1], cout), np.float32) * 0.1)
         dy = jnp.asarray(rng.standard_normal(_conv(x, w, stride, pad).shape, np.float32))
-        ours = jax_parts(x, w, dy, stride, pad, options)
-        default = ours if args.no_default else jax_parts(x, w, dy, stride, pad, {})
-        ref = torch_parts(x, w, dy, stride, pad)
+        ours, default, ref = time_parts(jax_parts(x, w, dy, stride, pad, options),
+                                        None if args.no_default else jax_parts(x, w, dy, stride, pad, {}),
+                                        torch_parts(x, w, dy, stride, pad))
+        if args.no_default:
+            default = ours
         shape_text = "x".join(map(str, shape)) + f"->{cout} k{k} s{stride}"
         for part in ("fwd", "dx", "dw"):
             rows.append(Row(f"convs/{name}/{part}", shape_text, ours[part], ref[part], reference="torch"))
@@ -159,7 +169,7 @@ def main(argv=None) -> int:
             f"{p} {ours[p]:6.1f} {default[p]:6.1f} {ref[p]:6.1f}" for p in ("fwd", "dx", "dw")), flush=True)
     print("\ntotals over the networks' convolutions (ms, weighted by use):")
     for column in ("hrjax", "xla-default", "torch"):
-        parts = [totals[(column, p)] for p in ("fwd", "dx", "dw")]
+        parts = [totals[(column, p)] for p in PARTS]
         print(f"  {column:12s} fwd {parts[0]:7.0f}  dx {parts[1]:7.0f}  dw {parts[2]:7.0f}  all {sum(parts):7.0f}")
     shape = f"2x{args.batch}x{args.height}x{args.width}"
     for column in ("hrjax", "xla-default"):

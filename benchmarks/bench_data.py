@@ -7,14 +7,15 @@ then measures, for each output size:
 - the obvious loader: one thread, ``cv2.imread`` + colour conversion + ``cv2.resize`` +
   ``np.stack``, per batch of pairs (two frames per pair);
 - where one frame's time goes, single-threaded on the same files: read (the bytes), decode,
-  convert (BGR -> RGB float32 in [0, 1]), resize, and the batch's assembly;
+  convert (BGR -> RGB float32 in [0, 1]), resize, and the batch's assembly, the five stages
+  timed interleaved (``benchmarks.timing.interleaved``), each over the frames of a batch;
 - ``hrjax.data.pipeline.BatchIterator`` over ``KittiRawPairs`` (what ``hrjax train`` runs) with
   1, 2, ... threads, in pairs per second after a warm-up;
 - the same source through grain (``MapDataset.shuffle().map(load).batch()`` read with
   ``ReadOptions(num_threads=...)``), when grain is installed: the JAX ecosystem's loader on the
   same frames and the same per-example work.
 
-    python benchmarks/bench_data.py [--sizes 256x832 128x416] [--threads 1 2] [--formats png jpg]
+    python -m benchmarks.bench_data [--sizes 256x832 128x416] [--threads 1 2] [--formats png jpg]
                                     [--frames 48] [--batches 12] [--json FILE]
 
 Decoding and resizing run in OpenCV, which releases the GIL, so the pipeline's rate scales with
@@ -25,23 +26,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import machine_summary  # noqa: E402
-
-from hrjax.data.images import resize_image  # noqa: E402
-from hrjax.data.kitti_raw import KittiRawPairs  # noqa: E402
-from hrjax.data.pipeline import BatchIterator  # noqa: E402
+from benchmarks.timing import interleaved, machine, once
+from hrjax.data.images import resize_image
+from hrjax.data.kitti_raw import KittiRawPairs
+from hrjax.data.pipeline import BatchIterator
 
 KITTI_SIZE = (375, 1242)
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
@@ -87,38 +82,48 @@ def obvious_batch(paths: list[tuple[Path, Path]], height: int, width: int) -> di
 
 
 def breakdown(paths: list[Path], height: int, width: int, repeats: int = 3) -> dict[str, float]:
-    """Median ms per frame of read, decode, convert and resize, and ms per batch of assembly."""
-    times = {"read": [], "decode": [], "convert": [], "resize": [], "assemble": []}
-    for _ in range(repeats):
-        frames = []
-        for path in paths:
-            t0 = time.perf_counter()
-            data = np.fromfile(path, np.uint8)
-            t1 = time.perf_counter()
-            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-            t2 = time.perf_counter()
-            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) * np.float32(1 / 255)
-            t3 = time.perf_counter()
-            frames.append(resize_image(image, height, width))
-            t4 = time.perf_counter()
-            for key, dt in zip(("read", "decode", "convert", "resize"), (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-                times[key].append(dt * 1e3)
-        for start in range(0, len(frames) - 2 * BATCH + 1, 2 * BATCH):
-            t0 = time.perf_counter()
+    """Ms per frame of read, decode, convert and resize, and ms per batch of assembly.
+
+    Each stage runs over all of ``paths`` on the previous stage's outputs (computed once
+    beforehand), the five stages interleaved over ``repeats`` rounds; the median round's time
+    divided by the frames (batches) it handled."""
+    data = [np.fromfile(path, np.uint8) for path in paths]
+    decoded = [cv2.imdecode(d, cv2.IMREAD_UNCHANGED) for d in data]
+
+    def convert(image):
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32) * np.float32(1 / 255)
+
+    converted = [convert(image) for image in decoded]
+    frames = [resize_image(image, height, width) for image in converted]
+    starts = range(0, len(frames) - 2 * BATCH + 1, 2 * BATCH)
+
+    def assemble():
+        for start in starts:
             np.stack(frames[start:start + BATCH])
             np.stack(frames[start + BATCH:start + 2 * BATCH])
-            times["assemble"].append((time.perf_counter() - t0) * 1e3)
-    return {key: statistics.median(values) for key, values in times.items() if values}
+
+    stages = {
+        "read": lambda: [np.fromfile(path, np.uint8) for path in paths],
+        "decode": lambda: [cv2.imdecode(d, cv2.IMREAD_UNCHANGED) for d in data],
+        "convert": lambda: [convert(image) for image in decoded],
+        "resize": lambda: [resize_image(image, height, width) for image in converted],
+        "assemble": assemble if starts else None,
+    }
+    per = {key: len(paths) for key in ("read", "decode", "convert", "resize")} | {"assemble": len(starts)}
+    times = interleaved(stages, warmup=0, repeats=repeats)
+    return {key: t.median_ms / per[key] for key, t in times.items() if t.runs}
 
 
 def pairs_per_second(iterator, batches: int) -> float:
     """Pairs per second of ``batches`` batches of ``iterator``, after 2 warm-up batches."""
     for _ in range(2):
         next(iterator)
-    start = time.perf_counter()
-    for _ in range(batches):
-        next(iterator)
-    return batches * BATCH / (time.perf_counter() - start)
+
+    def run():
+        for _ in range(batches):
+            next(iterator)
+
+    return batches * BATCH / once(run)[1]
 
 
 def pipeline_rate(source, threads: int, batches: int) -> float:
@@ -151,7 +156,7 @@ def main(argv=None) -> int:
     parser.add_argument("--batches", type=int, default=12, help="timed batches of 4 pairs per row")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
-    print(machine_summary(), f"| {os.cpu_count()} cores | opencv {cv2.__version__} "
+    print(machine(), f"| opencv {cv2.__version__} "
           f"(its own threads: {cv2.getNumThreads()})")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -164,12 +169,10 @@ def main(argv=None) -> int:
                 source = KittiRawPairs(root, split, height, width)
                 pairs = [(ref, tgt) for ref, tgt, _ in source.pairs]
                 obvious_batch(pairs[:BATCH], height, width)  # warm the page cache and OpenCV
-                start = time.perf_counter()
-                count = 0
-                for first in range(0, min(len(pairs), args.batches * BATCH) - BATCH + 1, BATCH):
-                    obvious_batch(pairs[first:first + BATCH], height, width)
-                    count += BATCH
-                obvious = count / (time.perf_counter() - start)
+                firsts = range(0, min(len(pairs), args.batches * BATCH) - BATCH + 1, BATCH)
+                _, seconds = once(lambda: [obvious_batch(pairs[first:first + BATCH], height, width)
+                                           for first in firsts])
+                obvious = len(firsts) * BATCH / seconds
                 parts = breakdown([p for pair in pairs[:BATCH] for p in pair], height, width)
                 row = {"format": fmt, "file_kib": size_kib, "size": shape, "obvious_pairs_per_s": obvious,
                        "per_frame_ms": parts}

@@ -10,26 +10,23 @@ resolution) against the target images. Rows, hrjax against torch (Monodepth2's f
 * ``<name>[xla]``: hrjax's pure-JAX error (``implementation="xla"``, what GPU and TPU run).
 
 The floor is the bytes that must move (both images read, the error or the gradient written)
-over the measured copy bandwidth.
+over the measured copy bandwidth. Each hrjax row is timed interleaved with its torch reference
+(``benchmarks.timing.interleaved``).
 
-    python benchmarks/bench_losses.py [--shapes 128x416 256x832] [--json FILE]
+    python -m benchmarks.bench_losses [--shapes 128x416 256x832] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
 import jax
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import Row, bandwidth_floor_ms, copy_bandwidth_gbs, machine_summary, report, time_fn  # noqa: E402
-
-from hrjax import xla_options  # noqa: E402
-from hrjax.losses import photometric_error  # noqa: E402
+from benchmarks.common import Row, bandwidth_floor_ms, copy_bandwidth_gbs, report
+from benchmarks.timing import interleaved, machine
+from hrjax import xla_options
+from hrjax.losses import photometric_error
 
 try:  # torch is optional
     import torch
@@ -87,7 +84,7 @@ def torch_fns(warped, target, cotangent):
 
 def run(shapes, repeats: int, min_time_s: float) -> list[Row]:
     bandwidth = copy_bandwidth_gbs()
-    print(f"# {machine_summary()}; measured copy bandwidth {bandwidth:.1f} GB/s")
+    print(f"# {machine()}; measured copy bandwidth {bandwidth:.1f} GB/s")
     rows = []
     for h, w in shapes:
         rng = np.random.default_rng(0)
@@ -98,18 +95,16 @@ def run(shapes, repeats: int, min_time_s: float) -> list[Row]:
         ours = hrjax_fns(*args)
         ours.update({f"{k}[xla]": fn for k, fn in hrjax_fns(*args, implementation="xla").items()})
         refs = torch_fns(warped, target, cotangent) if torch is not None else {}
-        ref_ms = {k: time_fn(fn, warmup=2, repeats=repeats, min_time_s=min_time_s).median_ms
-                  for k, fn in refs.items()}
         pixels = BATCH * VIEWS * h * w
         for name, fn in ours.items():
             base = name.removesuffix("[xla]")
+            hrjax_t, ref_t = interleaved([fn, refs.get(base)], warmup=2, repeats=repeats, min_time_s=min_time_s)
             # forward: both images in, the error out; backward adds the gradient out
             floats = 3 + 3 + 1 + (4 if base.endswith("backward") else 0)
             row = Row(name=name, shape=f"{BATCH}x{VIEWS}x{h}x{w}",
-                      hrjax_ms=time_fn(fn, warmup=2, repeats=repeats, min_time_s=min_time_s).median_ms,
-                      reference_ms=ref_ms.get(base, float("nan")),
+                      hrjax_ms=hrjax_t.median_ms, reference_ms=ref_t.median_ms,
                       floor_ms=bandwidth_floor_ms(floats * F32 * pixels, bandwidth),
-                      reference="torch eager" if base in ref_ms else "")
+                      reference="torch eager" if base in refs else "")
             rows.append(row)
             print(f"  {row.name:40s} {row.shape:14s} hrjax {row.hrjax_ms:8.2f} ms   ref {row.reference_ms:8.2f} ms",
                   flush=True)
@@ -120,7 +115,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="+", default=["128x416"], help="HxW")
     parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--min-time", type=float, default=0.5, help="seconds of timed work per entry")
+    parser.add_argument("--min-time", type=float, default=0.5,
+                        help="seconds of timed rounds per row (hrjax and torch)")
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
     args = parser.parse_args(argv)
     shapes = [tuple(int(s) for s in shape.lower().split("x")) for shape in args.shapes]

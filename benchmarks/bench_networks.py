@@ -1,12 +1,14 @@
 """Benchmark the networks: ResNet18 encoder, DepthNet and PoseNet forward+backward against PyTorch.
 
-The PyTorch side is ``torch_reference.py`` (hand-written equivalents, NCHW, eager), run when torch
-is installed. Both sides run in training mode (BatchNorm batch statistics) and differentiate a
-fixed linear functional of every output with respect to all parameters; the input is data.
+The PyTorch side is ``benchmarks/torch_reference.py`` (hand-written equivalents, NCHW, eager),
+run when torch is installed. Both sides run in training mode (BatchNorm batch statistics) and
+differentiate a fixed linear functional of every output with respect to all parameters; the
+input is data.
 hrjax and the reference are timed interleaved (one call of each per round), so the load of a
-shared machine hits both alike; medians after warm-up, compile time reported separately.
+shared machine hits both alike (``benchmarks.timing.interleaved``); medians after warm-up,
+compile time reported separately.
 
-    python benchmarks/bench_networks.py [--shapes 128x416 256x832] [--batch 4] [--quick] [--json FILE]
+    python -m benchmarks.bench_networks [--shapes 128x416 256x832] [--batch 4] [--quick] [--json FILE]
 
 Each row also reports FLOPs and bytes from XLA's cost analysis (convolutions counted again from
 the graph's shapes) and the achieved FLOP/s as a fraction of this machine's jitted matmul rate.
@@ -16,71 +18,35 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import statistics
 import sys
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import (  # noqa: E402
+from benchmarks.common import (
     Row,
     compiled_cost,
     count_conv_flops,
     format_table,
     jax_copy_bandwidth_gbs,
-    machine_summary,
+    load_average,
     matmul_gflops,
     report,
 )
-
-from hrjax import xla_options  # noqa: E402
-from hrjax.models import DepthNet, PoseNet, ResNet18Encoder, count_params  # noqa: E402
+from benchmarks.timing import interleaved, machine, once
+from hrjax import xla_options
+from hrjax.models import DepthNet, PoseNet, ResNet18Encoder, count_params
 
 try:  # torch is optional: without it only the hrjax columns are filled
     import torch
 
-    import torch_reference
+    from benchmarks import torch_reference
 except ImportError:  # pragma: no cover - depends on the machine
     torch = None
     torch_reference = None
-
-
-def load_average() -> str:
-    """The 1-minute load average of the machine (noise indicator), as text."""
-    try:
-        return f"{os.getloadavg()[0]:.2f}"
-    except OSError:  # pragma: no cover
-        return "?"
-
-
-def time_interleaved(
-    fns: Sequence[Callable[[], object] | None], *, warmup: int = 2, repeats: int = 10, min_time_s: float = 0.0
-) -> list[float]:
-    """Median wall time (ms) of each callable, timed round-robin (one call of each per round).
-
-    JAX results are blocked on inside the timed region; ``None`` entries give NaN.
-    """
-    live = [(i, f) for i, f in enumerate(fns) if f is not None]
-    for _ in range(warmup):
-        for _, f in live:
-            jax.block_until_ready(f())
-    times: dict[int, list[float]] = {i: [] for i, _ in live}
-    start_all = time.perf_counter()
-    rounds = 0
-    while rounds < repeats or (time.perf_counter() - start_all < min_time_s and rounds < 10 * repeats):
-        for i, f in live:
-            start = time.perf_counter()
-            jax.block_until_ready(f())
-            times[i].append((time.perf_counter() - start) * 1e3)
-        rounds += 1
-    return [statistics.median(times[i]) if i in times else math.nan for i in range(len(fns))]
 
 
 def _functional(outputs) -> jax.Array:
@@ -145,9 +111,7 @@ def bench_network(name: str, batch: int, height: int, width: int, args, peaks=No
     net = make_jax()
     jax_inputs = [jnp.asarray(x) for x in images]
     fb = jax_forward_backward(net, *jax_inputs)
-    start = time.perf_counter()
-    jax.block_until_ready(fb())
-    compile_fb = time.perf_counter() - start
+    _, compile_fb = once(fb)
     fwd = jax_forward(nnx.clone(net), *jax_inputs)
     jax.block_until_ready(fwd())
     torch_fb = torch_fwd = None
@@ -161,8 +125,11 @@ def bench_network(name: str, batch: int, height: int, width: int, args, peaks=No
         torch_fb = torch_reference.forward_backward(tnet, *t_inputs)
         torch_fwd = torch_forward(make_torch(), *t_inputs)
     load = load_average()
-    j_fb, t_fb = time_interleaved([fb, torch_fb], repeats=args.repeats, min_time_s=args.min_time)
-    j_fwd, t_fwd = time_interleaved([fwd, torch_fwd], repeats=args.repeats, min_time_s=args.min_time / 2)
+    # At most 10 x --repeats rounds however short the calls, as --min-time allows.
+    j_fb, t_fb = (t.median_ms for t in interleaved([fb, torch_fb], warmup=2, repeats=args.repeats,
+                                                    min_time_s=args.min_time, max_rounds=10 * args.repeats))
+    j_fwd, t_fwd = (t.median_ms for t in interleaved([fwd, torch_fwd], warmup=2, repeats=args.repeats,
+                                                      min_time_s=args.min_time / 2, max_rounds=10 * args.repeats))
     params = count_params(net)
     note = f"load {load}, compile {compile_fb:.1f} s, {params / 1e6:.2f} M params"
     rows = []
@@ -198,7 +165,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.torch_threads)
     if args.quick:
         args.shapes, args.repeats, args.min_time = ["128x416"], 4, 0.0
-    print(machine_summary(), f"| torch {torch.__version__ if torch else 'not installed'}"
+    print(machine(), f"| torch {torch.__version__ if torch else 'not installed'}"
           f" ({torch.get_num_threads() if torch else 0} threads)")
     peaks = (matmul_gflops(), jax_copy_bandwidth_gbs())
     print(f"this machine: {peaks[0]:.0f} GFLOP/s on a 2048x2048 float32 matmul, {peaks[1]:.1f} GB/s copy bandwidth")

@@ -1,30 +1,25 @@
 """Step cost of the official depth sharpening (``augment.sharpen_depth``) in the augmented views.
 
 Times the jitted batched ``augmented_views`` (diffuse filler, pure JAX, the official collision
-mask and 4x4 dilation) with and without ``sharpen_depth``, interleaved round-robin, and the
-sharpening alone, on a batch of smooth images with box-shaped depth edges.
+mask and 4x4 dilation) with and without ``sharpen_depth``, and the sharpening alone, timed
+interleaved (``benchmarks.timing.interleaved``), on a batch of smooth images with box-shaped
+depth edges.
 
-    python benchmarks/bench_sharpen.py [--shape 64x192] [--batch 4] [--repeats 30]
+    python -m benchmarks.bench_sharpen [--shape 64x192] [--batch 4] [--repeats 30]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import statistics
-import sys
-import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from hrjax.augment import augmentation_poses, augmented_views, sharpen_depth  # noqa: E402
-from hrjax.config import AugmentConfig  # noqa: E402
+from benchmarks.timing import interleaved, machine
+from hrjax.augment import augmentation_poses, augmented_views, sharpen_depth
+from hrjax.config import AugmentConfig
 
 
 def inputs(B, H, W, seed=0):
@@ -43,12 +38,13 @@ def inputs(B, H, W, seed=0):
             np.repeat(K[None], B, 0).astype(np.float32))
 
 
-def main():
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--shape", default="64x192")
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shape", default="64x192", help="HxW")
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=30)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    print(machine())
     H, W = (int(x) for x in args.shape.split("x"))
     image, depth, K = inputs(args.batch, H, W)
     base = AugmentConfig(filler="diffuse", collision_mask=True, dilation_4x4=True, translation=False)
@@ -63,22 +59,15 @@ def main():
         "views + sharpen": lambda: fns["views + sharpen"](image, depth, T_aug, K),
         "sharpen alone": lambda: fns["sharpen alone"](depth),
     }
-    for call in calls.values():
-        for _ in range(3):
-            jax.block_until_ready(call())
-    times = {name: [] for name in calls}
-    for _ in range(args.repeats):
-        for name, call in calls.items():
-            start = time.perf_counter()
-            jax.block_until_ready(call())
-            times[name].append((time.perf_counter() - start) * 1e3)
+    times = interleaved(calls, warmup=3, repeats=args.repeats)
     print(f"{jax.devices()[0].platform} x{jax.device_count()}, batch {args.batch} at {H}x{W}, "
           f"{args.repeats} interleaved repeats, ms (median, min):")
-    for name, values in times.items():
-        print(f"  {name:16s} {statistics.median(values):8.3f} {min(values):8.3f}")
-    extra = statistics.median(times["views + sharpen"]) - statistics.median(times["views"])
+    for name, t in times.items():
+        print(f"  {name:16s} {t.median_ms:8.3f} {t.min_ms:8.3f}")
+    extra = times["views + sharpen"].median_ms - times["views"].median_ms
     print(f"  sharpening adds {extra:.3f} ms a batch (median difference)")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

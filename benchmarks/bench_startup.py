@@ -2,7 +2,7 @@
 ``hrjax predict`` and ``hrjax demo``: wall time of each command with an empty cache, with the
 cache the first run filled, and with the cache off (``HRJAX_COMPILATION_CACHE=0``).
 
-    python benchmarks/bench_startup.py [--config cpu_small] [--steps 2] [--json FILE]
+    python -m benchmarks.bench_startup [--config cpu_small] [--steps 2] [--json FILE]
 
 Each command runs in a fresh process with its own ``HRJAX_CACHE_DIR`` (a temporary folder; the
 C++ kernels are built there once, before the timed runs). ``cpu_small`` is the paper's networks
@@ -17,14 +17,15 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+from benchmarks.timing import machine, once
 
 
 def run(args: list[str], env: dict) -> float:
-    start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "hrjax", *args], env=env, capture_output=True, text=True)
-    seconds = time.perf_counter() - start
+    """Seconds of ``python -m hrjax ARGS`` in a fresh process (``benchmarks.timing.once``)."""
+    done, seconds = once(lambda: subprocess.run([sys.executable, "-m", "hrjax", *args], env=env,
+                                                capture_output=True, text=True))
     if done.returncode != 0:
         raise SystemExit(f"hrjax {' '.join(args)} failed:\n{done.stderr[-3000:]}")
     return seconds
@@ -36,6 +37,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=2, help="steps of the first run; the resume adds as many")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
+    print(machine())
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -10,31 +10,28 @@ lever / without):
 
 * ``stem/input_grad``: the input gradient alone, (2B, H, W, 6) pairs -> 64 channels, jitted as
   hrjax jits (``hrjax.xla_options``), beside torch's ``conv2d_input`` when torch is installed;
-* ``stem/step/<row>``: the whole train step (``train_steps.HrjaxStep``) built twice, once with
-  the encoders' stems on ``lax.conv_general_dilated``.
+* ``stem/step/<row>``: the whole train step (``benchmarks.train_steps.HrjaxStep``) built twice,
+  once with the encoders' stems on ``lax.conv_general_dilated``.
 
-    python benchmarks/bench_stem.py [--rows M1 M2 M2+aug] [--shape 128x416] [--repeats 5] [--json FILE]
+Timed with ``benchmarks.timing.interleaved``.
+
+    python -m benchmarks.bench_stem [--rows M1 M2 M2+aug] [--shape 128x416] [--repeats 5] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 from unittest import mock
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from bench_networks import time_interleaved  # noqa: E402
-from common import Row, machine_summary, report  # noqa: E402
-from train_steps import BATCH, HrjaxStep  # noqa: E402
-
-from hrjax import xla_options  # noqa: E402
-from hrjax.models import layers  # noqa: E402
+from benchmarks.common import Row, report
+from benchmarks.timing import interleaved, machine
+from benchmarks.train_steps import BATCH, HrjaxStep
+from hrjax import xla_options
+from hrjax.models import layers
 
 try:  # torch is optional
     import torch
@@ -64,7 +61,7 @@ def input_grad_row(height: int, width: int, repeats: int) -> Row:
         grad_out = torch.from_numpy(np.asarray(cotangent).transpose(0, 3, 1, 2).copy())
         shape = (2 * BATCH, 6, height, width)
         fns.append(lambda: torch.nn.grad.conv2d_input(shape, weight, grad_out, stride=2, padding=3))
-    times = time_interleaved(fns, warmup=2, repeats=3 * repeats)
+    times = [t.median_ms for t in interleaved(fns, warmup=2, repeats=3 * repeats)]
     torch_ms = times[2] if torch is not None else float("nan")
     print(f"stem input gradient {2 * BATCH}x{height}x{width}x6 -> 64: space-to-depth {times[0]:.1f} ms, "
           f"direct {times[1]:.1f} ms, torch conv2d_input {torch_ms:.1f} ms")
@@ -77,7 +74,7 @@ def step_row(spec: str, height: int, width: int, repeats: int) -> Row:
     with_lever = HrjaxStep(num_pose_nets, augment, height, width)
     with mock.patch("hrjax.models.resnet.stem_conv_general_dilated", jax.lax.conv_general_dilated):
         without = HrjaxStep(num_pose_nets, augment, height, width)
-    ms_with, ms_without = time_interleaved([with_lever, without], warmup=1, repeats=repeats)
+    ms_with, ms_without = (t.median_ms for t in interleaved([with_lever, without], warmup=1, repeats=repeats))
     return Row(f"stem/step/{spec}", f"{BATCH}x{height}x{width}", ms_with, ms_without,
                reference="stems on lax")
 
@@ -90,7 +87,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
     args = parser.parse_args(argv)
     height, width = (int(v) for v in args.shape.split("x"))
-    print(machine_summary())
+    print(machine())
     rows = [input_grad_row(height, width, args.repeats)]
     for spec in args.rows:
         rows.append(step_row(spec, height, width, args.repeats))

@@ -2,23 +2,23 @@
 
 hrjax: ``hrjax.train.step.make_train_step`` with the paper's config (DepthNet ResNet18 + M
 PoseNets, Adam), wrapped by ``make_global_step`` on a one-device mesh with the state donated,
-as the train loop runs it. Reference: ``torch_reference.TrainStep`` (same architecture, both
-directions, M levels, 4 scales, L1 + SSIM through the inverse warp, geometric consistency,
-smoothness, Adam), when torch is installed. The +aug rows add the 6-DoF pose augmentation
+as the train loop runs it. Reference: ``benchmarks.torch_reference.TrainStep`` (same
+architecture, both directions, M levels, 4 scales, L1 + SSIM through the inverse warp, geometric
+consistency, smoothness, Adam), when torch is installed. The +aug rows add the 6-DoF pose augmentation
 (forward warp, hole filling, supervised pose loss), which has no torch counterpart: their
 reference column is empty.
 
-Timing: hrjax and torch steps interleaved (one of each per round; ``--separate``: each framework
-in its own block), medians after warm-up, the first hrjax call (compile + run) reported
-separately. Peak memory (``--memory``): the high-water mark of resident memory (VmHWM) of a fresh
-subprocess per configuration and framework that imports only that framework
-(``peak_memory_worker.py``; 3 steps); not ``ru_maxrss``, which Linux carries over from the
-parent at fork and exec. Batch 4, random images. The compiler's freed heap is returned after
+Timing: hrjax and torch steps interleaved (``benchmarks.timing.interleaved``, one of each per
+round; ``--separate``: each framework in its own block), medians after warm-up, the first hrjax
+call (compile + run) reported separately. Peak memory (``--memory``): the high-water mark of
+resident memory (VmHWM) of a fresh subprocess per configuration and framework that imports only
+that framework (``benchmarks.peak_memory_worker``; 3 steps); not ``ru_maxrss``, which Linux
+carries over from the parent at fork and exec. Batch 4, random images. The compiler's freed heap is returned after
 compiling, before the first step (``xla_options.release_host_heap``), as the train loop does;
 the memory worker also sets ``xla_options.map_large_allocations`` as the loop does, but the
 timed rows do not, since that setting would apply to the torch step in the same process too.
 
-    python benchmarks/bench_train_step.py [--quick] [--memory] [--scaling] [--json FILE]
+    python -m benchmarks.bench_train_step [--quick] [--memory] [--scaling] [--json FILE]
 
 Rows by name have their own config and size, whatever ``--shapes`` says: ``demo`` is the demo's
 step (``cpu_tiny``: quarter-width networks, 64x192, M = 2 + augmentation), ``M1@64x96`` and
@@ -45,29 +45,23 @@ import math
 import os
 import subprocess
 import sys
-import time
 
-import jax
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from bench_networks import load_average, time_interleaved  # noqa: E402
-from common import (  # noqa: E402
+from benchmarks.common import (
+    REPO_ROOT,
     Row,
     compiled_cost,
     count_conv_flops,
     format_table,
     jax_copy_bandwidth_gbs,
-    machine_summary,
+    load_average,
     matmul_gflops,
     report,
-    time_fn,
 )
-
-from hrjax import xla_options  # noqa: E402
-from hrjax.kernels import ENV_SWITCH  # noqa: E402
-from hrjax.models.layers import CONV_PATCHES_ENV  # noqa: E402
-from train_steps import BATCH, CONFIG, EXTRA_OVERRIDES_ENV, HrjaxStep, TorchStep  # noqa: E402
+from benchmarks.timing import interleaved, machine, once
+from benchmarks.train_steps import BATCH, CONFIG, EXTRA_OVERRIDES_ENV, HrjaxStep, TorchStep
+from hrjax import xla_options
+from hrjax.kernels import ENV_SWITCH
+from hrjax.models.layers import CONV_PATCHES_ENV
 
 try:  # torch is optional
     import torch
@@ -116,11 +110,13 @@ def build_step(num_pose_nets: int, augment: bool, height: int, width: int, confi
     switches ``settings`` set while it is traced and compiled."""
     with _env(settings):
         hr = HrjaxStep(num_pose_nets, augment, height, width, config=config)
-        start = time.perf_counter()
-        compiled = hr.step.lower(hr.state, hr.batch).compile()  # the calls reuse it
-        xla_options.release_host_heap()  # as the train loop does before its first step
-        jax.block_until_ready(hr())
-        first_s = time.perf_counter() - start
+
+        def first_call():
+            compiled = hr.step.lower(hr.state, hr.batch).compile()  # the calls reuse it
+            xla_options.release_host_heap()  # as the train loop does before its first step
+            return compiled, hr()
+
+        (compiled, _), first_s = once(first_call)
         conv_flops = count_conv_flops(hr.step.trace(hr.state, hr.batch).jaxpr.jaxpr)
     return hr, compiled, first_s, conv_flops
 
@@ -146,16 +142,16 @@ def measure(num_pose_nets: int, augment: bool, height: int, width: int, repeats:
                if (torch is not None and reference and not augment and config == CONFIG) else None)
     load_before = load_average()
     cpu_before = os.times()
-    wall_before = time.perf_counter()
-    if separate:
-        hr_ms, ref_ms = (
-            time_fn(fn, warmup=1, repeats=repeats, min_time_s=min_time).median_ms if fn else math.nan
-            for fn in (hr, ref)
-        )
-    else:
-        hr_ms, ref_ms = time_interleaved([hr, ref], warmup=1, repeats=repeats, min_time_s=min_time)
+
+    def timed():
+        if separate:  # one block per framework
+            return [interleaved([fn], warmup=1, repeats=repeats, min_time_s=min_time)[0].median_ms
+                    for fn in (hr, ref)]
+        return [t.median_ms for t in interleaved([hr, ref], warmup=1, repeats=repeats, min_time_s=min_time)]
+
+    (hr_ms, ref_ms), wall = once(timed)
     cpu = os.times()
-    busy = (cpu.user - cpu_before.user + cpu.system - cpu_before.system) / (time.perf_counter() - wall_before)
+    busy = (cpu.user - cpu_before.user + cpu.system - cpu_before.system) / wall
     name = (f"train_step/{name}" if name else row_name(num_pose_nets, augment)) + (
         "" if kernels else "/no_kernels") + (f"/{variant}" if variant else "")
     note = (
@@ -240,11 +236,10 @@ def small_scale_summary(rows) -> list[str]:
 def peak_rss(framework: str, num_pose_nets: int, augment: bool, height: int, width: int) -> dict:
     """Peak resident memory (VmHWM, GiB) of a fresh process that loads only ``framework``, builds
     the step and runs 3 steps (``maxrss_gib``); for JAX also the peak right after compiling and
-    XLA's temp/argument sizes (``peak_memory_worker.py``)."""
-    worker = os.path.join(os.path.dirname(os.path.abspath(__file__)), "peak_memory_worker.py")
-    cmd = [sys.executable, worker, framework, str(num_pose_nets), str(int(augment)), str(height),
-           str(width)]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    XLA's temp/argument sizes (``benchmarks.peak_memory_worker``, run from the repository root)."""
+    cmd = [sys.executable, "-m", "benchmarks.peak_memory_worker", framework, str(num_pose_nets),
+           str(int(augment)), str(height), str(width)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=REPO_ROOT).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -282,7 +277,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.torch_threads)
     if args.quick:
         args.shapes, args.rows, args.repeats = ["128x416"], ["M1"], 3
-    print(machine_summary(), f"| torch {torch.__version__ if torch else 'not installed'}"
+    print(machine(), f"| torch {torch.__version__ if torch else 'not installed'}"
           f" ({torch.get_num_threads() if torch else 0} threads) | XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
           + (f" | --set {' '.join(args.set)}" if args.set else ""))
     peaks = (matmul_gflops(), jax_copy_bandwidth_gbs())

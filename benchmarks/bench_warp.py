@@ -2,9 +2,10 @@
 
 References: a PyTorch Monodepth2-style warp (backproject / project + ``grid_sample``) with the
 same gradients, when torch is installed (it is not a dependency), and NumPy's ``minimum.at``
-z-buffer for the splat. Batch of 4 in float32; medians after warm-up.
+z-buffer for the splat. Batch of 4 in float32; medians after warm-up, each hrjax row timed
+interleaved with its references (``benchmarks.timing.interleaved``).
 
-    python benchmarks/bench_warp.py [--shapes 256x832 128x416] [--repeats 30] [--json FILE] [--xla]
+    python -m benchmarks.bench_warp [--shapes 256x832 128x416] [--repeats 30] [--json FILE] [--xla]
 
 On CPU the hrjax rows run the C++ kernels of ``hrjax.kernels``; ``--xla`` adds "<name>[xla]" rows
 for the pure-JAX implementation, which is what GPU and TPU run.
@@ -20,24 +21,14 @@ import argparse
 import functools
 import math
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import (  # noqa: E402
-    Row,
-    bandwidth_floor_ms,
-    copy_bandwidth_gbs,
-    machine_summary,
-    report,
-    time_fn,
-)
-
-from hrjax.geometry import forward_warp, inverse_warp, pose_vec_to_mat  # noqa: E402
+from benchmarks.common import Row, bandwidth_floor_ms, copy_bandwidth_gbs, report
+from benchmarks.timing import interleaved, machine
+from hrjax.geometry import forward_warp, inverse_warp, pose_vec_to_mat
 
 BATCH = 4
 F32 = 4  # bytes
@@ -228,7 +219,7 @@ FLOATS_PER_PIXEL = {
 
 def run(shapes, repeats: int, min_time_s: float, with_xla: bool = False) -> list[Row]:
     bandwidth = copy_bandwidth_gbs()
-    print(f"# {machine_summary()}; measured copy bandwidth {bandwidth:.1f} GB/s")
+    print(f"# {machine()}; measured copy bandwidth {bandwidth:.1f} GB/s")
     rows = []
     for shape in shapes:
         H, W = shape
@@ -239,14 +230,12 @@ def run(shapes, repeats: int, min_time_s: float, with_xla: bool = False) -> list
         refs = {**torch_fns(x), **numpy_fns(x)}
         refs.update({f"{k}[xla]": fn for k, fn in refs.items()})
         for name, fn in ours.items():
-            t_ours = time_fn(fn, warmup=3, repeats=repeats, min_time_s=min_time_s)
+            ref = refs.get(name, [])
+            candidates = ref if isinstance(ref, list) else [ref]
+            t_ours, *t_refs = interleaved([fn, *candidates], warmup=3, repeats=repeats, min_time_s=min_time_s)
             ref_ms, ref_name = math.nan, ""
-            if name in refs:
-                candidates = refs[name] if isinstance(refs[name], list) else [refs[name]]
-                ref_ms = min(
-                    time_fn(c, warmup=2, repeats=repeats, min_time_s=min_time_s).median_ms
-                    for c in candidates
-                )
+            if t_refs:  # the fastest of the reference's variants
+                ref_ms = min(t.median_ms for t in t_refs)
                 ref_name = "numpy minimum.at" if name.startswith("forward_warp") else "torch grid_sample"
             nbytes = FLOATS_PER_PIXEL[name.removesuffix("[xla]")] * F32 * BATCH * H * W
             row = Row(
@@ -263,7 +252,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="+", default=["256x832", "128x416"], help="HxW")
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--min-time", type=float, default=1.0, help="seconds of timed work per entry")
+    parser.add_argument("--min-time", type=float, default=1.0,
+                        help="seconds of timed rounds per row (hrjax and its references together)")
     parser.add_argument("--json", metavar="FILE", help="write the rows as a JSON list")
     parser.add_argument("--xla", action="store_true",
                         help="also time the pure-JAX warps (implementation='xla', as on GPU/TPU)")

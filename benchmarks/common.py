@@ -1,8 +1,7 @@
-"""Helpers shared by the benchmarks: timing, the machine's copy bandwidth, tables and JSON rows.
+"""Helpers shared by the benchmarks: the machine's peaks, cost counts, tables and JSON rows; and
+where the real KITTI sample files are (the tests and the studies in experiments/ read them too).
 
-Timings are medians of many runs after warm-up (the first calls compile and fill caches). JAX
-calls are synchronised with ``jax.block_until_ready`` inside the timed region, so asynchronous
-dispatch cannot hide work.
+Timing is ``benchmarks.timing`` (one interleaved timer, the machine line).
 """
 
 from __future__ import annotations
@@ -10,57 +9,31 @@ from __future__ import annotations
 import json
 import math
 import os
-import statistics
-import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from pathlib import Path
 
 import numpy as np
 
+from benchmarks.timing import interleaved
 
-@dataclass(frozen=True)
-class Timing:
-    """Wall-clock statistics of one callable, in milliseconds."""
-
-    median_ms: float
-    min_ms: float
-    max_ms: float
-    runs: int
+REPO_ROOT = Path(__file__).resolve().parents[1]
+KITTI_SAMPLES_ENV = "HRJAX_KITTI_SAMPLES"
 
 
-def _block(result: Any) -> Any:
+def kitti_samples_dir() -> Path:
+    """The folder of real KITTI sample files: $HRJAX_KITTI_SAMPLES, else ../shared/data/kitti_samples
+    beside the checkout (never copied into the repository)."""
+    env = os.environ.get(KITTI_SAMPLES_ENV)
+    return Path(env) if env else REPO_ROOT.parent / "shared" / "data" / "kitti_samples"
+
+
+def load_average() -> str:
+    """The 1-minute load average of the machine (noise indicator), as text."""
     try:
-        import jax
-    except ImportError:  # pragma: no cover - jax is a dependency
-        return result
-    return jax.block_until_ready(result)
-
-
-def time_fn(
-    fn: Callable[[], Any],
-    *,
-    warmup: int = 3,
-    repeats: int = 20,
-    min_time_s: float = 0.0,
-    max_repeats: int = 1000,
-) -> Timing:
-    """Time ``fn()`` (no arguments; close over the inputs): ``warmup`` untimed calls, then at least
-    ``repeats`` timed calls, continuing until ``min_time_s`` of timed work (at most ``max_repeats``).
-
-    JAX results are blocked on inside the timed region; NumPy and PyTorch CPU calls are synchronous.
-    """
-    for _ in range(warmup):
-        _block(fn())
-    times = []
-    total = 0.0
-    while len(times) < repeats or (total < min_time_s and len(times) < max_repeats):
-        start = time.perf_counter()
-        _block(fn())
-        elapsed = time.perf_counter() - start
-        times.append(elapsed * 1e3)
-        total += elapsed
-    return Timing(statistics.median(times), min(times), max(times), len(times))
+        return f"{os.getloadavg()[0]:.2f}"
+    except OSError:  # pragma: no cover
+        return "?"
 
 
 def copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
@@ -71,13 +44,8 @@ def copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
     """
     src = np.ones(nbytes // 8, dtype=np.float64)
     dst = np.empty_like(src)
-    np.copyto(dst, src)
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        np.copyto(dst, src)
-        best = min(best, time.perf_counter() - start)
-    return 2 * src.nbytes / best / 1e9
+    best_ms = interleaved([lambda: np.copyto(dst, src)], warmup=1, repeats=repeats, max_rounds=repeats)[0].min_ms
+    return 2 * src.nbytes / (best_ms / 1e3) / 1e9
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
@@ -87,20 +55,9 @@ def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
     import jax.numpy as jnp
 
     a = jnp.ones((n, n), jnp.float32)
-    return 2 * n**3 / _best_seconds(jax.jit(lambda x: x @ x), a, repeats) / 1e9
-
-
-def _best_seconds(jitted, x, repeats: int) -> float:
-    """The fastest of ``repeats`` calls of ``jitted(x)`` after one warm-up call."""
-    import jax
-
-    jax.block_until_ready(jitted(x))
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(jitted(x))
-        best = min(best, time.perf_counter() - start)
-    return best
+    square = jax.jit(lambda x: x @ x)
+    best_ms = interleaved([lambda: square(a)], warmup=1, repeats=repeats, max_rounds=repeats)[0].min_ms
+    return 2 * n**3 / (best_ms / 1e3) / 1e9
 
 
 def jax_copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> float:
@@ -114,13 +71,14 @@ def jax_copy_bandwidth_gbs(nbytes: int = 256 * 2**20, repeats: int = 10) -> floa
     import jax.numpy as jnp
 
     scale = jax.jit(lambda v: v * 1.0001, donate_argnums=0)
-    x = jax.block_until_ready(scale(jnp.ones((nbytes // 4,), jnp.float32)))
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        x = jax.block_until_ready(scale(x))
-        best = min(best, time.perf_counter() - start)
-    return 2 * x.nbytes / best / 1e9
+    x = [jax.block_until_ready(scale(jnp.ones((nbytes // 4,), jnp.float32)))]
+
+    def step():
+        x[0] = scale(x[0])
+        return x[0]
+
+    best_ms = interleaved([step], warmup=0, repeats=repeats, max_rounds=repeats)[0].min_ms
+    return 2 * x[0].nbytes / (best_ms / 1e3) / 1e9
 
 
 def compiled_cost(compiled) -> tuple[float, float]:
@@ -235,15 +193,3 @@ def report(rows: Sequence[Row], json_path: str | os.PathLike | None, *, notes: S
     if json_path:
         write_json(json_path, rows)
     return 0
-
-
-def machine_summary() -> str:
-    """One line describing where the numbers were measured."""
-    import platform
-
-    import jax
-
-    return (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
-        f"jax {jax.__version__} on {jax.default_backend()}"
-    )

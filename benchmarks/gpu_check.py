@@ -5,28 +5,25 @@ outputs, the gradients of a fixed linear functional of them (w.r.t. target depth
 reference depth) and the forward warp are computed on the default device and on the CPU, and the
 largest differences printed, relative to each quantity's scale. Non-zero exit if any exceeds its
 tolerance or if no accelerator is present. Rows (``--json``): the accelerator's time for each kernel,
-with the CPU's time as the reference.
+with the CPU's time as the reference, the two timed interleaved (``benchmarks.timing.interleaved``).
 
-    python benchmarks/gpu_check.py [--shape 256x832] [--json FILE]
+    python -m benchmarks.gpu_check [--shape 256x832] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
-import os
 import sys
 
 import jax
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from bench_warp import BATCH, _linear_loss, _warp_batch, make_inputs  # noqa: E402
-from common import Row, report, time_fn  # noqa: E402
-
-import hrjax.kernels  # noqa: E402
-from hrjax.geometry import forward_warp, pose_vec_to_mat  # noqa: E402
+import hrjax.kernels
+from benchmarks.bench_warp import BATCH, _linear_loss, _warp_batch, make_inputs
+from benchmarks.common import Row, report
+from benchmarks.timing import interleaved, machine
+from hrjax.geometry import forward_warp, pose_vec_to_mat
 
 # Relative tolerances (max |a - b| / max |b|) for float32 kernels that differ only in summation
 # order and fused multiply-adds, compared where both devices agree that the pixel projects inside.
@@ -48,12 +45,26 @@ def kernels():
     return fwd, grad, splat
 
 
+def device_calls(x: dict, device) -> dict:
+    """{kernel name: zero-argument call} of the kernels on ``x`` placed on ``device``."""
+    a = {k: jax.device_put(v, device) for k, v in x.items()}
+    fwd, grad, splat = kernels()
+    T = jax.jit(jax.vmap(pose_vec_to_mat))(a["pose_vec"])
+    return {
+        "inverse_warp/forward": lambda: fwd(a["image"], a["tgt_depth"], a["pose_vec"], a["K"], a["ref_depth"]),
+        "inverse_warp/forward+backward": lambda: grad(a["tgt_depth"], a["pose_vec"], a["ref_depth"], a["image"],
+                                                      a["K"], a["cot_image"], a["cot_proj"], a["cot_sampled"]),
+        "forward_warp": lambda: splat(a["image"], a["tgt_depth"], T, a["K"]),
+    }
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shape", default="256x832", help="HxW")
     parser.add_argument("--json", metavar="FILE")
     parser.add_argument("--allow-cpu", action="store_true", help="compare the CPU with itself (smoke test)")
     args = parser.parse_args(argv)
+    print(machine())
     accelerator = jax.devices()[0]
     cpu = jax.devices("cpu")[0]
     print(f"accelerator: {accelerator.device_kind} ({accelerator.platform}); reference: CPU")
@@ -62,24 +73,19 @@ def main(argv=None) -> int:
         return 2
     H, W = (int(v) for v in args.shape.split("x"))
     x = make_inputs(BATCH, H, W)
-    results, times = {}, {}
+    results, calls_on = {}, {}
     for where, device in (("accelerator", accelerator), ("cpu", cpu)):
-        a = {k: jax.device_put(v, device) for k, v in x.items()}
-        fwd, grad, splat = kernels()
-        T = jax.jit(jax.vmap(pose_vec_to_mat))(a["pose_vec"])
-        calls = {
-            "inverse_warp/forward": lambda: fwd(a["image"], a["tgt_depth"], a["pose_vec"], a["K"], a["ref_depth"]),
-            "inverse_warp/forward+backward": lambda: grad(a["tgt_depth"], a["pose_vec"], a["ref_depth"], a["image"],
-                                                          a["K"], a["cot_image"], a["cot_proj"], a["cot_sampled"]),
-            "forward_warp": lambda: splat(a["image"], a["tgt_depth"], T, a["K"]),
-        }
+        calls = calls_on[where] = device_calls(x, device)
         out = {name: jax.tree.map(np.asarray, call()) for name, call in calls.items()}
         warped, valid, projected, sampled = out["inverse_warp/forward"]
         d_tgt, d_pose, d_ref = out["inverse_warp/forward+backward"]
         results[where] = {"warped": warped, "valid": valid.astype(np.float32), "projected": projected,
                           "sampled": sampled, "d tgt_depth": d_tgt, "d pose_vec": d_pose, "d ref_depth": d_ref,
                           "splat": out["forward_warp"]}
-        times[where] = {name: time_fn(call, warmup=3, repeats=20).median_ms for name, call in calls.items()}
+    times = {"accelerator": {}, "cpu": {}}
+    for name in calls_on["accelerator"]:
+        acc, ref = interleaved([calls_on["accelerator"][name], calls_on["cpu"][name]], warmup=3, repeats=20)
+        times["accelerator"][name], times["cpu"][name] = acc.median_ms, ref.median_ms
     failures = 0
     valid_acc, valid_ref = results["accelerator"]["valid"], results["cpu"]["valid"]
     agree = valid_acc == valid_ref

@@ -1,7 +1,7 @@
-"""Peak resident memory of one train step configuration in a fresh process (bench_train_step.py
---memory runs it once per framework and configuration).
+"""Peak resident memory of one train step configuration in a fresh process
+(``benchmarks.bench_train_step --memory`` runs it once per framework and configuration).
 
-    python benchmarks/peak_memory_worker.py {jax,torch} M AUGMENT HEIGHT WIDTH
+    python -m benchmarks.peak_memory_worker {jax,torch} M AUGMENT HEIGHT WIDTH
 
 Only the chosen framework is imported. Prints one JSON line: ``maxrss_gib``, the high-water mark
 of resident memory (VmHWM) after 3 steps, and for JAX ``maxrss_after_compile_gib`` and XLA's
@@ -11,14 +11,12 @@ of resident memory (VmHWM) after 3 steps, and for JAX ``maxrss_after_compile_gib
 
 from __future__ import annotations
 
+import argparse
 import json
-import os
 import resource
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from train_steps import HrjaxStep, TorchStep  # noqa: E402
+from benchmarks.train_steps import HrjaxStep, TorchStep
 
 
 def peak_rss_gib() -> float:
@@ -33,8 +31,15 @@ def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def main(framework: str, num_pose_nets: str, augment: str, height: str, width: str) -> int:
-    m, aug, h, w = int(num_pose_nets), bool(int(augment)), int(height), int(width)
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("framework", choices=("jax", "torch"))
+    parser.add_argument("num_pose_nets", type=int, metavar="M")
+    parser.add_argument("augment", type=int, choices=(0, 1), metavar="AUGMENT", help="1: with augmentation")
+    parser.add_argument("height", type=int, metavar="HEIGHT")
+    parser.add_argument("width", type=int, metavar="WIDTH")
+    args = parser.parse_args(argv)
+    framework, m, aug, h, w = args.framework, args.num_pose_nets, bool(args.augment), args.height, args.width
     out = {}
     if framework == "jax":
         import jax
@@ -53,10 +58,8 @@ def main(framework: str, num_pose_nets: str, augment: str, height: str, width: s
             out["xla_argument_gib"] = analysis.argument_size_in_bytes / 2**30
         step.step = compiled
         run = lambda: jax.block_until_ready(step())  # noqa: E731
-    elif framework == "torch":
-        run = TorchStep(m, h, w)
     else:
-        raise SystemExit(f"framework must be jax or torch, not {framework!r}")
+        run = TorchStep(m, h, w)
     for _ in range(3):
         run()
     out["maxrss_gib"] = peak_rss_gib()
@@ -66,4 +69,4 @@ def main(framework: str, num_pose_nets: str, augment: str, height: str, width: s
 
 
 if __name__ == "__main__":
-    sys.exit(main(*sys.argv[1:6]))
+    sys.exit(main())

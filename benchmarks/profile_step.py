@@ -1,9 +1,9 @@
 """Where the hrjax train step's time goes: JAX's profiler over a few steps, summed per HLO op.
 
-    python benchmarks/profile_step.py [--rows M1 M2+aug] [--shape 128x416] [--steps 3] [--json FILE]
+    python -m benchmarks.profile_step [--rows M1 M2+aug] [--shape 128x416] [--steps 3] [--json FILE]
 
-Each row builds the production step of ``bench_train_step.py`` (the paper's networks, batch 4,
-one device, state donated), compiles it, runs one step, then records ``--steps`` steps with
+Each row builds the production step of ``benchmarks.bench_train_step`` (the paper's networks,
+batch 4, one device, state donated), compiles it, runs one step, then records ``--steps`` steps with
 ``jax.profiler.trace``. The trace's events of the XLA CPU executor are named after the compiled
 program's instructions (``convolution.12``, ``fusion.3``, ``custom-call.7``); each is put in a
 category from the optimised HLO: convolutions (and fusions around one), the C++ kernels
@@ -29,16 +29,12 @@ import os
 import re
 import sys
 import tempfile
-import time
 
 import jax
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from common import machine_summary  # noqa: E402
-
-from hrjax import xla_options  # noqa: E402
-from train_steps import HrjaxStep  # noqa: E402
+from benchmarks.timing import machine, once
+from benchmarks.train_steps import HrjaxStep
+from hrjax import xla_options
 
 ROWS = {"M1": (1, False), "M2": (2, False), "M2+aug": (2, True)}
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*[^=]*?\s([\w\-]+)\(", re.M)
@@ -116,11 +112,12 @@ def profile(row: str, height: int, width: int, steps: int) -> dict:
     xla_options.release_host_heap()
     jax.block_until_ready(step())
     with tempfile.TemporaryDirectory() as folder:
-        start = time.perf_counter()
-        with jax.profiler.trace(folder):
-            for _ in range(steps):
-                jax.block_until_ready(step())
-        wall_ms = (time.perf_counter() - start) * 1e3 / steps
+        def traced_steps():
+            with jax.profiler.trace(folder):
+                for _ in range(steps):
+                    jax.block_until_ready(step())
+
+        wall_ms = once(traced_steps)[1] * 1e3 / steps
         events, workers = trace_events(folder)
     per_instruction: dict[str, float] = collections.defaultdict(float)
     for e in events:
@@ -146,7 +143,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
     height, width = (int(v) for v in args.shape.split("x"))
-    print(machine_summary())
+    print(machine())
     results = []
     for row in args.rows:
         result = profile(row, height, width, args.steps)

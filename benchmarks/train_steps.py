@@ -1,8 +1,9 @@
-"""The two train steps that bench_train_step.py compares, each importing only its framework.
+"""The two train steps that ``benchmarks.bench_train_step`` compares, each importing only its
+framework.
 
-``HrjaxStep`` loads JAX and hrjax, ``TorchStep`` loads torch and ``torch_reference``, both when
-constructed: the peak-memory worker (``peak_memory_worker.py``) measures a process that holds
-one framework, as a training process would.
+``HrjaxStep`` loads JAX and hrjax, ``TorchStep`` loads torch and ``benchmarks.torch_reference``,
+both when constructed: the peak-memory worker (``benchmarks.peak_memory_worker``) measures a
+process that holds one framework, as a training process would.
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ class TorchStep:
 
     def __init__(self, num_pose_nets: int, height: int, width: int):
         import torch
-        import torch_reference
+
+        from benchmarks import torch_reference
 
         self.step = torch_reference.TrainStep(num_pose_nets)
         batch = make_batch(BATCH, height, width)

@@ -39,6 +39,8 @@ os.environ["HRJAX_COMPILATION_CACHE"] = "0"
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from benchmarks.common import kitti_samples_dir  # noqa: E402
+
 if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
     jax.config.update("jax_disable_most_optimizations", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
@@ -141,14 +143,10 @@ def implementation(request) -> str:
     return request.param
 
 
-def kitti_samples_dir() -> Path:
-    """The folder of real KITTI sample files: $HRJAX_KITTI_SAMPLES, else ../shared/data/kitti_samples."""
-    env = os.environ.get("HRJAX_KITTI_SAMPLES")
-    return Path(env) if env else REPO_ROOT.parent / "shared" / "data" / "kitti_samples"
-
-
 @pytest.fixture(scope="session")
 def kitti_samples() -> Path:
+    """The real KITTI sample files (``benchmarks.common.kitti_samples_dir``, which the studies read
+    too); the test is skipped without them."""
     path = kitti_samples_dir()
     if not (path / "README.txt").exists():
         pytest.skip(f"real KITTI samples not found at {path}")

@@ -2,7 +2,7 @@
 random moments, a truncated newest checkpoint, a second trainer, a corrupt PNG, a NaN batch.
 
 Marked integration: minutes on 2 cores (every process starts JAX; the lives share a
-compilation cache, so only the first compiles). benchmarks/soak_kills.py is the long version.
+compilation cache, so only the first compiles). experiments/soak_kills.py is the long version.
 """
 
 from __future__ import annotations
@@ -11,19 +11,16 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from experiments import soak_kills
+from hrjax.train.workdir_lock import LOCK_FILE, read_holder
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-import soak_kills  # noqa: E402
-
-from hrjax.train.workdir_lock import LOCK_FILE, read_holder  # noqa: E402
 
 pytestmark = pytest.mark.integration
 

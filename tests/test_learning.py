@@ -1,4 +1,4 @@
-"""A short regression check that the method learns (benchmarks/stability.py has the evidence).
+"""A short regression check that the method learns (experiments/stability.py has the evidence).
 
 500 steps of ``cpu_ablation`` shrunk to 32x96 (quarter-width networks, M = 2, augmentation on)
 with the shipped defaults must bring the held-out depth error well below a constant depth's, and

@@ -1,4 +1,4 @@
-"""The studies' plumbing (benchmarks/study.py, ablation.py, stability.py): every row builds, a run
+"""The studies' plumbing (experiments/study.py, ablation.py, stability.py): every row builds, a run
 writes its results.json entry, a repeated command skips finished runs; the kitti06 world stages
 the real KITTI frames and its baselines reproduce the numbers quoted for them."""
 
@@ -6,21 +6,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
+from experiments import ablation, ablation_levels, lr_schedule, stability, study
 from hrjax.config import load_config, to_dict
-
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-sys.path.insert(0, str(BENCHMARKS))
-
-import ablation  # noqa: E402
-import ablation_levels  # noqa: E402
-import lr_schedule  # noqa: E402
-import stability  # noqa: E402
-import study  # noqa: E402
 
 @pytest.mark.parametrize("module, base", [(ablation, "cpu_ablation"),
                                           (stability, "cpu_tiny")])

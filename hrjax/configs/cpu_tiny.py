@@ -12,7 +12,7 @@ def get_config():
         data=DataConfig(dataset="synthetic", height=64, width=192, synthetic_sequences=4,
                         synthetic_frames=60),
         # The demo's rate is hrjax demo's DEMO_OVERRIDES. `--set optim.schedule=cosine` anneals it
-        # over the run's budget (--steps or --minutes); benchmarks/lr_schedule.py compares the two.
+        # over the run's budget (--steps or --minutes); experiments/lr_schedule.py compares the two.
         optim=OptimConfig(schedule="constant"),
         train=TrainConfig(batch_size=4, num_steps=2000, log_every=10, checkpoint_every=200),
     )

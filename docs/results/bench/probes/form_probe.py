@@ -1,7 +1,6 @@
-import sys, jax, jax.numpy as jnp, numpy as np
-sys.path.insert(0, 'benchmarks')
-from bench_networks import time_interleaved
-from bench_conv_forms import taps_conv
+import jax, jax.numpy as jnp, numpy as np
+from benchmarks.timing import interleaved
+from benchmarks.bench_conv_forms import taps_conv
 from hrjax import xla_options
 from hrjax.models.layers import patches_conv
 P = ((1,1),(1,1))
@@ -30,5 +29,5 @@ for shape, co in [((8,64,192,4),4), ((8,64,192,4),1), ((8,32,96,8),1), ((8,32,96
     ref = fs["lax"](x, w, dy)
     for n, f in fs.items():
         err = max(float(jnp.max(jnp.abs(a-b)/ (1+jnp.max(jnp.abs(b))))) for a,b in zip(f(x,w,dy), ref)); assert err < 1e-4, (n, err)
-    ms = time_interleaved([lambda f=f: f(x,w,dy) for f in fs.values()], warmup=1, repeats=7)
+    ms = [t.median_ms for t in interleaved([lambda f=f: f(x,w,dy) for f in fs.values()], warmup=1, repeats=7)]
     print(shape, co, {n: round(m,2) for n, m in zip(fs, ms)}, flush=True)

@@ -1,6 +1,5 @@
-import sys, time, jax, jax.numpy as jnp, numpy as np
-sys.path.insert(0, 'benchmarks')
-from bench_networks import time_interleaved
+import time, jax, jax.numpy as jnp, numpy as np
+from benchmarks.timing import interleaved
 from hrjax import xla_options
 base = xla_options.compiler_options()
 def conv(x, w): return jax.lax.conv_general_dilated(x, w, (1,1), ((1,1),(1,1)), dimension_numbers=("NHWC","HWIO","NHWC"))
@@ -22,5 +21,5 @@ for shape, co in [((8,64,192,4),4), ((8,32,96,24),8), ((8,64,192,4),1), ((8,16,4
             err = max(float(jnp.max(jnp.abs(a-b))) for a,b in zip(ref,got))
         except Exception as e:
             print(n, "rejected", str(e)[:100]); continue
-    ms = time_interleaved(fns, warmup=1, repeats=7)
+    ms = [t.median_ms for t in interleaved(fns, warmup=1, repeats=7)]
     print(shape, co, {n: round(m,2) for n, m in zip(names, ms)}, flush=True)

@@ -1,6 +1,5 @@
-import sys, jax, jax.numpy as jnp, numpy as np
-sys.path.insert(0, 'benchmarks')
-from bench_networks import time_interleaved
+import jax, jax.numpy as jnp, numpy as np
+from benchmarks.timing import interleaved
 from hrjax import xla_options
 from hrjax.models.layers import space_to_depth_conv, patches_conv
 P = ((3,3),(3,3))
@@ -17,5 +16,5 @@ for shape, co in [((8,128,416,3),64), ((8,128,416,6),64), ((8,64,192,3),16)]:
         dw = xla_options.jit(lambda x, w, dy, f=f: jax.vjp(lambda w: f(x, w), w)[1](dy)[0])
         np.testing.assert_allclose(fwd(x, w), lax_conv(x, w), rtol=1e-3, atol=1e-3)
         fns += [lambda fwd=fwd: fwd(x, w), lambda dw=dw: dw(x, w, dy)]; names += [n + ".fwd", n + ".dw"]
-    ms = time_interleaved(fns, warmup=1, repeats=7)
+    ms = [t.median_ms for t in interleaved(fns, warmup=1, repeats=7)]
     print(shape, co, {n: round(m,2) for n, m in zip(names, ms)}, flush=True)

@@ -1,6 +1,5 @@
-import os, sys, time, re
-sys.path.insert(0, 'benchmarks')
-from train_steps import HrjaxStep
+import os, time, re
+from benchmarks.train_steps import HrjaxStep
 for rnd in range(2):
     for v in ("1", "0"):
         os.environ["HRJAX_CONV_PATCHES"] = v

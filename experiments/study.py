@@ -1,19 +1,21 @@
 """Resumable studies: rows (configs) x seeds, each trained with held-out evaluation, one JSON.
 
-The machinery of ``ablation.py`` (the paper's Table III at CPU scale) and ``stability.py`` (the
-causes of the training collapse). A run is one (row, seed, world, steps): it trains in
-``OUT/runs/<world>/<row>/seed<seed>`` (checkpoints there, so an interrupted run resumes), is
-evaluated on the held-out set every ``--eval-every`` steps, and is appended to
-``OUT/results.json`` when it finishes; a rerun skips what is there. ``OUT/results_<world>_<steps>.md``
-(mean +- standard deviation over seeds, the steps' differences, the held-out curves' medians),
-``.png`` beside it (bars with error bars) and ``OUT/curves_<world>_<steps>.png`` (held-out
-abs_rel / RPE against the step) are rewritten from the JSON after every run.
+The machinery of ``experiments.ablation`` (the paper's Table III at CPU scale),
+``experiments.stability`` (the causes of the training collapse) and ``experiments.lr_schedule``. A
+run is one (row, seed, world, steps): it trains in ``OUT/runs/<world>/<row>/seed<seed>``
+(checkpoints there, so an interrupted run resumes), is evaluated on the held-out set every
+``--eval-every`` steps, and is appended to ``OUT/results.json`` when it finishes; a rerun skips what
+is there. ``OUT/results_<world>_<steps>.md`` (mean +- standard deviation over seeds, the steps'
+differences, the held-out curves' medians), ``.png`` beside it (bars with error bars) and
+``OUT/curves_<world>_<steps>.png`` (held-out abs_rel / RPE against the step) are rewritten from the
+JSON after every run.
 
 Worlds:
   synthetic  train on the rendered street (4 drives), score on a drive of another world seed
              (exact depth and poses);
   kitti06    self-supervised training on the 51 real frames of KITTI odometry sequence 06
-             ($HRJAX_KITTI_SAMPLES or ../shared/data/kitti_samples; no label is used), then
+             (``benchmarks.common.kitti_samples_dir``: $HRJAX_KITTI_SAMPLES or
+             ../shared/data/kitti_samples; no label is used), then
              the trajectory of the same frames against the ground truth: transductive, pose only.
 """
 
@@ -26,12 +28,13 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from typing import NamedTuple
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from benchmarks.common import kitti_samples_dir
+
 WORLDS = ("synthetic", "kitti06")
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "a1")
 POSE_KEYS = ("rpe_trans", "rpe_rot", "ate_5frame", "ate")
@@ -57,11 +60,6 @@ class Row:
 
 
 # ------------------------------------------------------------------------------------ worlds
-
-def kitti_samples_dir() -> Path:
-    env = os.environ.get("HRJAX_KITTI_SAMPLES")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "kitti_samples"
-
 
 def stage_kitti06(out: Path) -> Path:
     """A KITTI odometry layout of the 51 sample frames of sequence 06 under ``OUT/data``.

@@ -1,8 +1,8 @@
 """Kill -9 soak: `python -m hrjax train --config cpu_test` killed again and again, then compared
 with an uninterrupted run of the same steps.
 
-    python benchmarks/soak_kills.py --kills 20 --steps 120 --checkpoint-every 5 --out soak_out
-    python benchmarks/soak_kills.py --minutes 30 ...
+    python -m experiments.soak_kills --kills 20 --steps 120 --checkpoint-every 5 --out soak_out
+    python -m experiments.soak_kills --minutes 30 ...
 
 Each life of the trainer is killed with SIGKILL at one of these kinds of moment, drawn at
 random: while it trains (``train``: a random delay after its first new step), during a
@@ -228,7 +228,7 @@ def markdown(result: dict) -> str:
     ])
 
 
-def main() -> int:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kills", type=int, help="kill this many times (default 20 unless --minutes)")
     parser.add_argument("--minutes", type=float, help="kill for this long instead")
@@ -237,7 +237,7 @@ def main() -> int:
     parser.add_argument("--window", type=float, default=4.0, help="seconds: kill delays are drawn below this")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("soak_out"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     kills = args.kills if args.kills is not None or args.minutes is not None else 20
     out = args.out.absolute()
     shutil.rmtree(out / "killed", ignore_errors=True)
@@ -248,7 +248,7 @@ def main() -> int:
                       minutes=args.minutes, seed=args.seed, window=args.window, cache=out / "cache", logs=out / "logs")
     straight_run(out / "straight", steps=args.steps, checkpoint_every=args.checkpoint_every, cache=out / "cache")
     comparison = compare_final(out / "killed", out / "straight", args.steps)
-    command = " ".join(["python", "benchmarks/soak_kills.py", *sys.argv[1:]])
+    command = " ".join(["python", "-m", "experiments.soak_kills", *(sys.argv[1:] if argv is None else argv)])
     result = summary(lives, comparison, {"command": command, "steps": args.steps,
                                          "checkpoint_every": args.checkpoint_every,
                                          "seconds": time.monotonic() - started})

@@ -1,13 +1,13 @@
 """The demo's constant learning rate against a schedule that anneals over the run's budget,
 paired by seed, each trained to several step budgets as separate runs.
 
-    python benchmarks/lr_schedule.py [--seeds 0 1 2] [--steps 1000 3000] [--schedules constant cosine]
-                                     [--eval-every 250] [--out docs/results/lr_schedule] [--set KEY=VALUE ...]
+    python -m experiments.lr_schedule [--seeds 0 1 2] [--steps 1000 3000] [--schedules constant cosine]
+                                      [--eval-every 250] [--out docs/results/lr_schedule] [--set KEY=VALUE ...]
 
 Every run is the demo's config (``cpu_tiny``: M = 2 + 6-DoF augmentation, quarter-width networks at
 64x192, ``hrjax demo``'s rate 5e-4) with ``optim.schedule`` set, trained to ``train.num_steps`` =
 its budget (a schedule anneals over its own run's budget), with a held-out evaluation every
-``--eval-every`` steps and at the end (``benchmarks/study.py``: runs in ``OUT/runs/synthetic/<schedule>_<steps>/seed<S>``,
+``--eval-every`` steps and at the end (``experiments.study``: runs in ``OUT/runs/synthetic/<schedule>_<steps>/seed<S>``,
 resumed from their checkpoints when interrupted, appended to ``OUT/results.json`` when finished
 and skipped when the command is repeated).
 
@@ -25,13 +25,10 @@ import math
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import study  # noqa: E402
-from study import Row  # noqa: E402
-
-from hrjax.choices import LR_SCHEDULES  # noqa: E402
-from hrjax.commands.demo import DEMO_OVERRIDES  # noqa: E402
+from experiments import study
+from experiments.study import Row
+from hrjax.choices import LR_SCHEDULES
+from hrjax.commands.demo import DEMO_OVERRIDES
 
 WORLD = "synthetic"
 BASE_CONFIG = "cpu_tiny"

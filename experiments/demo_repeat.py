@@ -1,7 +1,7 @@
 """``hrjax demo`` as a user runs it, several times: its defaults (augmentation on) against the
 same demo with augmentation off, one run per seed, and the spread over seeds.
 
-    python benchmarks/demo_repeat.py [--seeds 0 1 2] [--minutes 10] [--out docs/results/demo]
+    python -m experiments.demo_repeat [--seeds 0 1 2] [--minutes 10] [--out docs/results/demo]
 
 Each run is the real command (``hrjax demo --workdir OUT/runs/<variant>/seed<S> --minutes M``,
 ``--set train.seed=S``, plus ``augment.enabled=false`` for the second variant); a run whose

@@ -1,29 +1,32 @@
 """The paper's Table III ablation at CPU scale, with error bars over seeds.
 
-    python benchmarks/ablation.py --rows ROW [ROW ...] --seeds S [S ...] [--steps N] [--out DIR]
-                                  [--world synthetic|kitti06]
+    python -m experiments.ablation --rows ROW [ROW ...] --seeds S [S ...] [--steps N] [--out DIR]
+                                   [--world synthetic|kitti06]
 
 Each row is one config, everything else equal (data, steps, learning rate, seeds); results go to
 ``DIR/results.json`` (one entry per run: row, seed, world, steps, seconds, depth {abs_rel, sq_rel,
 rmse, a1}, pose {rpe_trans, rpe_rot, ate_5frame} of the last PoseNet level), with a markdown
-table, bars with error bars and held-out curves beside it (``benchmarks/study.py``). A finished
+table, bars with error bars and held-out curves beside it (``experiments.study``). A finished
 run is skipped when the command is repeated, an interrupted one resumes from its checkpoint.
 
 Scale: the shipped config ``cpu_ablation`` (64x192, quarter-width networks, 1000 steps), chosen
-so that the whole table (31 runs) fits in about three hours on a 2-core CPU; see docs/results.md.
-World ``kitti06`` trains on the 51 real frames at the same size.
+so that Table III's seven rows (31 runs: five rows at 5 seeds, two at 3) fit in about three hours
+on a 2-core CPU; see docs/results.md. World ``kitti06`` trains on the 51 real frames at the same
+size.
+
+A row sets only what it names: the rest (the augmentation of ``augmentation``, the loss weights
+of every row) is hrjax's defaults of the commit that runs it, and results.json keeps each run's
+overrides, not those defaults. ``augmentation`` is hrjax's augmentation as it stands (6-DoF,
+relative units, alpha_4 = 2, w_q = -3 in docs/results.md's studies); the official recipe is
+``official_augmentation``.
 """
 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from study import Row, main  # noqa: E402
-
-from hrjax.config import ABSOLUTE_TRANSLATION, OFFICIAL_DEFAULT_SCHEDULE  # noqa: E402
+from experiments.study import Row, main
+from hrjax.configs import ABSOLUTE_TRANSLATION, OFFICIAL_DEFAULT_SCHEDULE
 
 AUGMENT = ("augment.enabled=true",)
 # Every piece of the official augmentation recipe (img_aug2, augmentation_loss,

@@ -1,7 +1,7 @@
 """Does the second PoseNet refine the first one's pose? Each level of the chain of every finished
 study run with M >= 2, scored on the study's held-out drive.
 
-    python benchmarks/ablation_levels.py [--out docs/results/ablation] [--world synthetic] [--rows R ...] [--seeds S ...]
+    python -m experiments.ablation_levels [--out docs/results/ablation] [--world synthetic] [--rows R ...] [--seeds S ...]
 
 A study run keeps its last checkpoint (``OUT/runs/<world>/<row>/seed<s>``); this loads it, chains
 the relative poses of level m = 1..M over the held-out drive and scores them as the study does
