@@ -51,7 +51,7 @@ def _mean_std(values):
 
 
 def summarize(runs: dict) -> str:
-    lines = ["| demo | seeds | steps | " + " | ".join(KEYS) + " | best abs_rel (step) |",
+    lines = ["| demo | seeds | steps | " + " | ".join(KEYS) + " | lowest held-out abs_rel (step) |",
              "|---" * (len(KEYS) + 4) + "|"]
     baseline = None
     for variant, reports in runs.items():
@@ -63,8 +63,10 @@ def summarize(runs: dict) -> str:
             mean, std = _mean_std([r[source]["trained"].get(key) for r in reports])
             cells.append(f"{mean:.4f} +- {std:.4f}" if not math.isnan(std) else f"{mean:.4f}")
         steps = "/".join(str(r["run"]["steps"]) for r in reports)
-        best = ", ".join(f"{r['best']['eval/abs_rel']:.3f} ({r['best']['step']})" for r in reports if "best" in r)
-        lines.append(f"| {variant} | {len(reports)} | {steps} | " + " | ".join(cells) + f" | {best} |")
+        # "lowest" (the report's key since 2026-12-21; "best" before): on the test drive, a diagnostic
+        lowest = [r.get("lowest", r.get("best")) for r in reports]
+        low = ", ".join(f"{r['eval/abs_rel']:.3f} ({r['step']})" for r in lowest if r)
+        lines.append(f"| {variant} | {len(reports)} | {steps} | " + " | ".join(cells) + f" | {low} |")
         baseline = reports[0]
     if baseline is not None:
         cells = [f"{baseline['depth']['baseline'][k]:.4f}" if k in ("abs_rel", "a1")
