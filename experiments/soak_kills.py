@@ -118,7 +118,7 @@ def one_life(workdir: Path, command: list[str], env: dict, mode: str | None, rng
              if re.search(r"does not restore|unfinished save|taking over the lock|WARNING: checkpoint", line)]
     return {
         "mode": mode, "killed": proc.returncode == -signal.SIGKILL, "returncode": proc.returncode,
-        "seconds": round(time.monotonic() - started, 2), "resumed_from": int(resumed.group(1)) if resumed else 0,
+        "seconds": round(time.monotonic() - started, 2), "resumed_from": int(resumed.group(1)) if resumed else None,
         "last_logged_step": logged_step(workdir), "checkpoints": finished, "unfinished_saves": unfinished,
         "checkpoint_bytes": disk_bytes(workdir / "checkpoints"), "notes": notes,
         "error": text.strip().splitlines()[-1] if proc.returncode not in (0, -signal.SIGKILL) and text.strip() else "",
@@ -150,10 +150,31 @@ def kill_loop(workdir: Path, *, steps: int, checkpoint_every: int, kills: int | 
             break  # finished (or failed) before the kill
     if not lives or lives[-1]["killed"]:
         lives.append(one_life(workdir, command, env, None, rng, window, logs / f"life_{len(lives):03d}.err"))
-    for life, following in zip(lives, lives[1:]):
-        if life["killed"]:
-            life["steps_lost"] = max(0, life["last_logged_step"] - following["resumed_from"])
+    count_steps_lost(lives)
     return lives
+
+
+def count_steps_lost(lives: list[dict]) -> None:
+    """Sets ``steps_lost`` on every killed life: the last step it logged minus the step the next
+    life that trains resumed from (0: a fresh start, no checkpoint finished yet).
+
+    A life killed in "startup" mode dies within ``window`` seconds of its launch, long before its
+    imports and compile end, so it trains nothing and loses nothing (0); it is skipped when
+    looking for the next resume, since it never reaches one (it would otherwise read as a resume
+    from step 0 and count its predecessor's loss again, or the whole run)."""
+    def trains(life: dict) -> bool:
+        return not life["killed"] or life["mode"] != "startup"
+
+    for i, life in enumerate(lives):
+        if not life["killed"]:
+            continue
+        if not trains(life):
+            life["steps_lost"] = 0
+            continue
+        following = next((later for later in lives[i + 1:] if trains(later)), None)
+        if following is not None:
+            start = following["resumed_from"] or 0
+            life["steps_lost"] = max(0, life["last_logged_step"] - start)
 
 
 def straight_run(workdir: Path, *, steps: int, checkpoint_every: int, cache: Path) -> dict:
@@ -194,7 +215,7 @@ def compare_final(killed: Path, straight: Path, step: int) -> dict:
 
 def summary(lives: list[dict], comparison: dict, args: dict) -> dict:
     killed = [life for life in lives if life["killed"]]
-    lost = [life["steps_lost"] for life in killed if "steps_lost" in life]
+    lost = [life["steps_lost"] for life in killed if "steps_lost" in life and life["mode"] != "startup"]
     return {
         "command": args["command"], "steps": args["steps"], "checkpoint_every": args["checkpoint_every"],
         "kills": len(killed), "kills_by_mode": {m: sum(life["mode"] == m for life in killed) for m in ALL_MODES},
@@ -219,8 +240,9 @@ def markdown(result: dict) -> str:
         f"run finished: {result['survived']}",
         f"- final train state bit-identical to the uninterrupted run: {result['bit_identical']} "
         f"({result['arrays']} arrays); metrics.jsonl losses identical: {result['metrics_losses_identical']}",
-        f"- steps lost per kill: max {lost['max']}, mean {lost['mean']:.1f} (checkpoint_every "
-        f"{result['checkpoint_every']}; {lost['over_checkpoint_every']} kills lost more): {lost['per_kill']}",
+        f"- steps lost per kill after training began (start-up kills lose nothing): max {lost['max']}, "
+        f"mean {lost['mean']:.1f} (checkpoint_every {result['checkpoint_every']}; "
+        f"{lost['over_checkpoint_every']} of {len(lost['per_kill'])} lost more): {lost['per_kill']}",
         f"- checkpoint disk use after each life (MiB): {', '.join(f'{x:.2f}' for x in mb)}",
         f"- kills that left an unfinished save behind: {result['unfinished_saves_seen_after_kills']}",
         f"- messages seen: {'; '.join(result['notes']) or 'none'}",
@@ -237,7 +259,24 @@ def main(argv=None) -> int:
     parser.add_argument("--window", type=float, default=4.0, help="seconds: kill delays are drawn below this")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("soak_out"))
+    parser.add_argument("--recount", action="store_true",
+                        help="only count the steps lost again from OUT/soak.json's lives and rewrite its reports")
     args = parser.parse_args(argv)
+    if args.recount:
+        result = json.loads((args.out / "soak.json").read_text())
+        lives = result.pop("lives")
+        for life in lives:
+            life.pop("steps_lost", None)
+        count_steps_lost(lives)
+        comparison = {k: result[k] for k in ("bit_identical", "arrays", "different", "metrics_losses_identical")}
+        result = summary(lives, comparison, {"command": result["command"], "steps": result["steps"],
+                                             "checkpoint_every": result["checkpoint_every"],
+                                             "seconds": result["seconds"]})
+        result["lives"] = lives
+        (args.out / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
+        (args.out / "soak.md").write_text(markdown(result))
+        print(markdown(result))
+        return 0
     kills = args.kills if args.kills is not None or args.minutes is not None else 20
     out = args.out.absolute()
     shutil.rmtree(out / "killed", ignore_errors=True)
