@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -55,3 +57,19 @@ class RandomPairs:
             target, reference = target[:, ::-1].copy(), reference[:, ::-1].copy()
         K = np.array([[self.width, 0, self.width / 2], [0, self.width, self.height / 2], [0, 0, 1]], np.float32)
         return {"target": target, "reference": reference, "K": K}
+
+
+@contextlib.contextmanager
+def compiled_programs():
+    """The names of the programs XLA compiles inside the block (JAX's monitoring events)."""
+    names = []
+
+    def on_event(event, duration, fun_name=None, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            names.append(fun_name)
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from _train_fixtures import RandomPairs, TinyNet, tiny_loss
+from _train_fixtures import RandomPairs, TinyNet, compiled_programs, tiny_loss
 from hrjax.config import Config, OptimConfig, TrainConfig
 from hrjax.train.checkpoint import flatten_state
 from hrjax.train.loop import TrainClock, budget_time_fraction, train
@@ -176,17 +176,8 @@ def test_the_time_budget_drives_the_rate(tmp_path):
     moves 1 s at every reading, so p grows from step to step by the loop's readings per step."""
     ticks = itertools.count()
     config = cosine_config(1_000_000)
-    compiled = []
-
-    def on_event(event, duration, fun_name=None, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiled.append(fun_name)
-
-    jax.monitoring.register_event_duration_secs_listener(on_event)
-    try:
+    with compiled_programs() as compiled:
         result = run(config, tmp_path, max_seconds=40.0, clock=TrainClock(now=lambda: float(next(ticks))))
-    finally:
-        jax.monitoring.unregister_event_duration_listener(on_event)
     assert 5 < result.step < 40  # stopped by the budget
     assert sum("global_step" in str(name) for name in compiled) == 1, compiled  # a new fraction is no new program
     rates = np.array([line["train/learning_rate"] for line in logged(tmp_path)]) / config.optim.learning_rate

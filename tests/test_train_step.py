@@ -14,7 +14,7 @@ import pytest
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from _train_fixtures import RandomPairs, TinyNet, tiny_loss
+from _train_fixtures import RandomPairs, TinyNet, compiled_programs, tiny_loss
 from hrjax.config import Config, OptimConfig
 from hrjax.train.state import create_train_state, make_optimizer, make_schedule
 from hrjax.train.step import make_global_step, make_train_step, shard_train_step, step_key
@@ -207,17 +207,8 @@ def test_train_loop_compiles_the_step_once_before_the_first_step(tmp_path):
     from hrjax.train.loop import train
 
     config = Config(train=TrainConfig(batch_size=4, num_steps=3, log_every=1, checkpoint_every=1000))
-    compiled = []
-
-    def on_event(event, duration, fun_name=None, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiled.append(fun_name)
-
-    jax.monitoring.register_event_duration_secs_listener(on_event)
-    try:
+    with compiled_programs() as compiled:
         train(config, tmp_path, loss_fn=tiny_loss, model_fn=TinyNet, source=RandomPairs(), progress=False)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(on_event)
     assert sum("global_step" in str(name) for name in compiled) == 1, compiled
     assert [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
 
