@@ -168,8 +168,10 @@ ACCELERATOR_PATH_MODULES = {
 
 # The costliest modules, costliest first (from CI's --durations). pytest-xdist hands whole files
 # to its workers in collection order (`--dist loadfile --no-loadscope-reorder` in pyproject.toml):
-# the long ones start first and the short ones fill in at the end, instead of one worker running
-# a four-minute file while the other has finished. A module not listed keeps its place after these.
+# the long ones start first and the short ones fill in at the end, so that no worker is left
+# alone with a four-minute file (xdist's own order, by test count, put the one-test files last).
+# On 2 cores the suite is bound by the CPU either way (README: measured). A module not listed
+# keeps its place after these.
 COSTLIEST_MODULES = (
     # integration tier
     "test_training_processes", "test_fault_injection", "test_learning", "test_cli_predict",
