@@ -45,11 +45,6 @@ def make_rows(schedules, budgets) -> dict[str, Row]:
                                 f"{s} rate over a {n}-step budget") for n in budgets for s in schedules}
 
 
-def _finished(results: list[dict], row: str, seed: int, steps: int) -> dict | None:
-    return next((e for e in results if e["row"] == row and e["seed"] == seed and e["world"] == WORLD
-                 and e["steps"] == steps), None)
-
-
 def _cell(value: float | None, signed: bool = False) -> str:
     if value is None or not math.isfinite(value):
         return "-"
@@ -63,7 +58,7 @@ def report(results: list[dict], schedules, budgets, seeds) -> str:
     others = [s for s in schedules if s != BASELINE]
 
     def abs_rel(schedule, steps, seed):
-        entry = _finished(results, row_name(schedule, steps), seed, steps)
+        entry = study.finished_entry(results, row_name(schedule, steps), seed, WORLD, steps)
         return None if entry is None else study._value(entry, "abs_rel")
 
     lines = [f"# Learning-rate schedule: `{BASE_CONFIG}` + `{' '.join(DEMO_OVERRIDES)}`, seeds {list(seeds)}", "",
@@ -147,7 +142,7 @@ def main(argv=None) -> int:
     for index, (seed, n, schedule) in enumerate([] if args.report_only else todo, 1):
         name = row_name(schedule, n)
         label = f"[{index}/{len(todo)}] {schedule} {n} steps seed {seed}"
-        if _finished(results, name, seed, n) is not None:
+        if study.finished_entry(results, name, seed, WORLD, n) is not None:
             print(f"{label}: done, skipped", flush=True)
             continue
         print(f"{label}: training", flush=True)

@@ -175,6 +175,11 @@ def save_results(out: Path, results: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+def finished_entry(results: list[dict], row: str, seed: int, world: str, steps: int) -> dict | None:
+    """The recorded run of ``row`` and ``seed`` on ``world`` at ``steps``, or None: not run yet."""
+    return next((e for e in _entries(results, row, world, steps) if e["seed"] == seed), None)
+
+
 def _entries(results: list[dict], row: str, world: str, steps: int) -> list[dict]:
     """The runs of one row of one study (world and steps)."""
     return [e for e in results if e["row"] == row and e["world"] == world and e["steps"] == steps]
@@ -452,9 +457,7 @@ def main(argv: Sequence[str] | None, rows: dict[str, Row], *, description: str, 
     todo = [(r, s) for s in args.seeds for r in args.rows]
     if not args.report_only:
         for index, (name, seed) in enumerate(todo, 1):
-            done = any(e["row"] == name and e["seed"] == seed and e["world"] == args.world
-                       and e["steps"] == args.steps for e in results)
-            if done:
+            if finished_entry(results, name, seed, args.world, args.steps) is not None:
                 print(f"[{index}/{len(todo)}] {name} seed {seed}: done, skipped", flush=True)
                 continue
             print(f"[{index}/{len(todo)}] {name} seed {seed}: training {args.steps} steps ({args.world})",
