@@ -250,6 +250,13 @@ def markdown(result: dict) -> str:
     ])
 
 
+def write_reports(out: Path, result: dict, lives: list[dict]) -> None:
+    """OUT/soak.json (the summary with every life) and OUT/soak.md, which is also printed."""
+    (out / "soak.json").write_text(json.dumps({**result, "lives": lives}, indent=2) + "\n")
+    (out / "soak.md").write_text(markdown(result))
+    print(markdown(result))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kills", type=int, help="kill this many times (default 20 unless --minutes)")
@@ -272,10 +279,7 @@ def main(argv=None) -> int:
         result = summary(lives, comparison, {"command": result["command"], "steps": result["steps"],
                                              "checkpoint_every": result["checkpoint_every"],
                                              "seconds": result["seconds"]})
-        result["lives"] = lives
-        (args.out / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
-        (args.out / "soak.md").write_text(markdown(result))
-        print(markdown(result))
+        write_reports(args.out, result, lives)
         return 0
     kills = args.kills if args.kills is not None or args.minutes is not None else 20
     out = args.out.absolute()
@@ -291,10 +295,7 @@ def main(argv=None) -> int:
     result = summary(lives, comparison, {"command": command, "steps": args.steps,
                                          "checkpoint_every": args.checkpoint_every,
                                          "seconds": time.monotonic() - started})
-    result["lives"] = lives
-    (out / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / "soak.md").write_text(markdown(result))
-    print(markdown(result))
+    write_reports(out, result, lives)
     return 0 if result["bit_identical"] and result["survived"] else 1
 
 
