@@ -263,29 +263,27 @@ def test_more_unreadable_examples_than_allowed_stop_with_one_line():
 
 
 class ThreadHosts:
-    """Two hosts' BatchIterators in two threads with the ``exchange`` of
-    ``distributed.unreadable_exchange``, its all-gather replaced by a barrier over shared slots."""
+    """Two hosts' BatchIterators in two threads with ``distributed.unreadable_exchange``, its
+    all-gather replaced by a barrier over shared slots."""
 
     def __init__(self, source, batch_size, seed, max_skipped, capacity):
-        from hrjax.train.distributed import merge_unreadable
+        from hrjax.train.distributed import unreadable_exchange
 
         self.barrier = threading.Barrier(2)
-        self.slots = np.full((2, capacity), -1, np.int64)
+        self.slots = np.full((2, capacity), -1, np.int32)
         self.iterators = []
         for host in range(2):
-            def exchange(local, host=host):
-                indices = sorted(local)[:capacity]
+            def allgather(mine, host=host):
                 self.barrier.wait()
-                self.slots[host] = -1
-                self.slots[host, :len(indices)] = indices
+                self.slots[host] = mine
                 self.barrier.wait()
                 gathered = self.slots.copy()
                 self.barrier.wait()
-                return merge_unreadable(local, gathered)
+                return gathered
 
             self.iterators.append(BatchIterator(source, batch_size, seed=seed, flip=False, shard=(host, 2),
                                                 max_skipped=max_skipped, warn=lambda line: None,
-                                                exchange=exchange))
+                                                exchange=unreadable_exchange(capacity, allgather)))
 
     def run(self, batches):
         """{host: [(skipped after each batch) ..., or the error that stopped it]}"""

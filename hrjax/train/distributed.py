@@ -153,18 +153,25 @@ def merge_unreadable(local: Mapping[int, str], gathered: np.ndarray) -> dict[int
     return union
 
 
-def unreadable_exchange(capacity: int):
+def unreadable_exchange(capacity: int, allgather=None):
     """``exchange`` for ``BatchIterator``: the union of the hosts' unreadable examples, through
     one all-gather per batch of ``capacity`` indices per host (``max_skipped + 1`` is enough: a
-    host with more already exceeds the budget, and the union then does too)."""
-    from jax.experimental import multihost_utils
+    host with more already exceeds the budget, and the union then does too).
+
+    ``allgather`` (this host's (capacity,) int32 -> every host's, stacked) defaults to
+    ``multihost_utils.process_allgather``; tests pass one of threads.
+    """
+    if allgather is None:
+        from jax.experimental import multihost_utils
+
+        allgather = multihost_utils.process_allgather
 
     def exchange(local: Mapping[int, str]) -> dict[int, str]:
-        mine = np.full((capacity,), -1, np.int64)
+        # int32 on the wire: JAX's default without x64; a dataset index fits it
+        mine = np.full((capacity,), -1, np.int32)
         indices = sorted(local)[:capacity]
         mine[:len(indices)] = indices
-        # int32 on the wire: JAX's default without x64; a dataset index fits it
-        gathered = np.asarray(multihost_utils.process_allgather(mine.astype(np.int32)))
+        gathered = np.asarray(allgather(mine))
         return merge_unreadable(local, gathered.reshape(-1, capacity).astype(np.int64))
 
     return exchange
