@@ -82,15 +82,45 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, synthetic_world):
+def world(tmp_path_factory, synthetic_world) -> Path:
+    """The test run's world with its first frame corrupt: pair 0 (frames 0 and 1) cannot be read.
+    In the runs' two steps only host 1 meets it (asserted below), so the hosts' ``data/skipped``
+    equals the one-device run's only if they count the union of what each skipped."""
+    copy = tmp_path_factory.mktemp("world")
+    shutil.copytree(synthetic_world, copy / synthetic_world.name)
+    shutil.copytree(synthetic_world.with_name(synthetic_world.name + "_test"),
+                    copy / (synthetic_world.name + "_test"))
+    frame = sorted((copy / synthetic_world.name / "sequences" / "00" / "image_2").glob("*.png"))[0]
+    frame.write_bytes(frame.read_bytes()[:200])
+    return copy / synthetic_world.name
+
+
+def pairs_loaded(world: Path, host: int, hosts: int) -> set[int]:
+    """The pair indices ``host`` of ``hosts`` loads in the runs' STEPS batches."""
+    from hrjax.config import load_config
+    from hrjax.data.pipeline import BatchIterator
+    from hrjax.train.loop import build_source
+
+    config = load_config("cpu_test", [f"data.root={world}", "train.batch_size=4"])
+    iterator = BatchIterator(build_source(config, world.parent), 4, seed=config.train.seed, shard=(host, hosts),
+                             flip=config.data.flip)
+    try:
+        return {index for position in range(STEPS) for index, _ in iterator.examples(position)}
+    finally:
+        iterator.close()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, world):
     """Four processes at once: one device (with the progress bar), two devices, and two hosts
     with two devices each. {name: (work directory, CompletedProcess)}."""
+    assert 0 in pairs_loaded(world, 1, 2) and 0 not in pairs_loaded(world, 0, 2)
     base = tmp_path_factory.mktemp("processes")
     coordinator = f"127.0.0.1:{free_port()}"
     processes = {
-        "one": start(command(base / "one", synthetic_world, progress=True)),
-        "two": start(command(base / "two", synthetic_world, devices=2)),
-        **{f"host{i}": start(command(base / "hosts", synthetic_world, devices=2),
+        "one": start(command(base / "one", world, progress=True)),
+        "two": start(command(base / "two", world, devices=2)),
+        **{f"host{i}": start(command(base / "hosts", world, devices=2),
                              JAX_COORDINATOR_ADDRESS=coordinator,
                              JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i)) for i in range(2)},
     }
@@ -129,29 +159,33 @@ def test_two_devices_and_two_hosts_train_like_one_device(runs, name):
     for a, b in zip(one, many):
         for key in COMPARED:
             assert b[key] == pytest.approx(a[key], rel=RTOL), (name, a["step"], key)
+        assert b["data/skipped"] == a["data/skipped"] == 1, (name, a["step"])  # the corrupt pair 0
+    if name == "host0":
+        assert "skipping example 0" in runs["host1"][1].stderr
+        assert "skipping example 0" not in runs["host0"][1].stderr
     assert sorted(p.name for p in (runs[name][0] / "checkpoints").iterdir()) == ["2"]
 
 
-def test_the_hosts_checkpoint_resumes_in_one_process(runs, tmp_path, synthetic_world):
+def test_the_hosts_checkpoint_resumes_in_one_process(runs, tmp_path, world):
     workdir = tmp_path / "hosts"
     shutil.copytree(runs["host0"][0], workdir)
-    resumed = run(command(workdir, synthetic_world, steps=3, devices=2))
+    resumed = run(command(workdir, world, steps=3, devices=2))
     assert resumed.returncode == 0, resumed.stderr[-4000:]
     assert "resuming from step 2" in resumed.stderr
     assert [m["step"] for m in metrics(workdir)] == [1, 2, 3]
 
 
-def test_resuming_a_finished_run_trains_nothing_and_a_mismatched_model_is_refused(runs, tmp_path, synthetic_world):
+def test_resuming_a_finished_run_trains_nothing_and_a_mismatched_model_is_refused(runs, tmp_path, world):
     workdir = tmp_path / "one"
     shutil.copytree(runs["one"][0], workdir)
     last_line = runs["one"][1].stdout.strip().splitlines()[-1]
-    again = run(command(workdir, synthetic_world))
+    again = run(command(workdir, world))
     assert again.returncode == 0, again.stderr[-4000:]
     assert "resuming from step 2" in again.stderr
     assert again.stdout.strip().splitlines()[-1] == last_line
     assert len(metrics(workdir)) == 2
 
-    other = run(command(workdir, synthetic_world, steps=4, overrides=("model.num_pose_nets=1",)))
+    other = run(command(workdir, world, steps=4, overrides=("model.num_pose_nets=1",)))
     assert other.returncode == 2
     err = other.stderr.strip().splitlines()[-1]
     assert err.startswith("hrjax train: error: work directory ")

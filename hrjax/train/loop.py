@@ -385,9 +385,9 @@ def train(
                 BatchIterator(source, config.train.batch_size, seed=config.train.seed,
                               position=begun.position, num_threads=config.data.num_threads,
                               flip=config.data.flip, shard=(jax.process_index(), jax.process_count()),
-                              max_skipped=config.data.max_skipped, known_unreadable=begun.unreadable)
-            # Not distributed.unreadable_exchange: its all-gather timed out in the hosts' test (a gloo
-            # context waits 30 s for the other host, which was still compiling its step).
+                              max_skipped=config.data.max_skipped, known_unreadable=begun.unreadable,
+                              exchange=(dist.unreadable_exchange(config.data.max_skipped + 1)
+                                        if jax.process_count() > 1 else None))
             )
             guard = NonfiniteGuard(config, begun.nonfinite_in_a_row)
             state, step, last = _run_steps(
