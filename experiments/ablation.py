@@ -5,7 +5,7 @@
 
 Each row is one config, everything else equal (data, steps, learning rate, seeds); results go to
 ``DIR/results.json`` (one entry per run: row, seed, world, steps, seconds, depth {abs_rel, sq_rel,
-rmse, a1}, pose {rpe_trans, rpe_rot, ate_5frame} of the last PoseNet level), with a markdown
+rmse, a1}, pose {rpe_trans, rpe_rot, snippet_ate} of the last PoseNet level), with a markdown
 table, bars with error bars and held-out curves beside it (``experiments.study``). A finished
 run is skipped when the command is repeated, an interrupted one resumes from its checkpoint.
 

@@ -43,6 +43,10 @@ def trainer_env(cache: Path) -> dict[str, str]:
     return env
 
 
+# --sync-checkpoints: each save finishes before the next step
+SYNC_OVERRIDES = ("train.async_checkpoints=false",)
+
+
 def train_command(workdir: Path, steps: int, checkpoint_every: int, overrides=()) -> list[str]:
     return [sys.executable, "-m", "hrjax", "train", "--config", "cpu_test", "--workdir", str(workdir),
             "--steps", str(steps), "--no-progress", "--set", f"train.checkpoint_every={checkpoint_every}",
@@ -127,7 +131,8 @@ def one_life(workdir: Path, command: list[str], env: dict, mode: str | None, rng
 
 def kill_loop(workdir: Path, *, steps: int, checkpoint_every: int, kills: int | None = None,
               minutes: float | None = None, seed: int = 0, window: float = 4.0, modes=MODES,
-              cycle: bool = False, cache: Path | None = None, logs: Path | None = None) -> list[dict]:
+              cycle: bool = False, cache: Path | None = None, logs: Path | None = None,
+              overrides=()) -> list[dict]:
     """Lives of the trainer in ``workdir``: killed ``kills`` times (or for ``minutes``), then one
     that finishes. ``modes`` drawn at random, or in turn with ``cycle``. Returns one record per
     life; ``steps_lost`` on the killed ones."""
@@ -136,7 +141,7 @@ def kill_loop(workdir: Path, *, steps: int, checkpoint_every: int, kills: int | 
     logs = logs or workdir.parent / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     env = trainer_env(cache)
-    command = train_command(workdir, steps, checkpoint_every)
+    command = train_command(workdir, steps, checkpoint_every, overrides)
     deadline = None if minutes is None else time.monotonic() + 60 * minutes
     lives = []
     while (kills is None or len(lives) < kills) and (deadline is None or time.monotonic() < deadline):
@@ -177,9 +182,9 @@ def count_steps_lost(lives: list[dict]) -> None:
             life["steps_lost"] = max(0, life["last_logged_step"] - start)
 
 
-def straight_run(workdir: Path, *, steps: int, checkpoint_every: int, cache: Path) -> dict:
+def straight_run(workdir: Path, *, steps: int, checkpoint_every: int, cache: Path, overrides=()) -> dict:
     started = time.monotonic()
-    proc = subprocess.run(train_command(workdir, steps, checkpoint_every), cwd=REPO, env=trainer_env(cache),
+    proc = subprocess.run(train_command(workdir, steps, checkpoint_every, overrides), cwd=REPO, env=trainer_env(cache),
                           capture_output=True, text=True, timeout=1800)
     if proc.returncode != 0:
         raise RuntimeError(f"the uninterrupted run failed: {proc.stderr.strip().splitlines()[-1:]}")
@@ -218,6 +223,7 @@ def summary(lives: list[dict], comparison: dict, args: dict) -> dict:
     lost = [life["steps_lost"] for life in killed if "steps_lost" in life and life["mode"] != "startup"]
     return {
         "command": args["command"], "steps": args["steps"], "checkpoint_every": args["checkpoint_every"],
+        "async_checkpoints": args.get("async_checkpoints", True),
         "kills": len(killed), "kills_by_mode": {m: sum(life["mode"] == m for life in killed) for m in ALL_MODES},
         "survived": lives[-1]["returncode"] == 0 and lives[-1]["last_logged_step"] == args["steps"],
         "steps_lost": {"per_kill": lost, "max": max(lost, default=0), "mean": sum(lost) / max(len(lost), 1),
@@ -241,7 +247,8 @@ def markdown(result: dict) -> str:
         f"- final train state bit-identical to the uninterrupted run: {result['bit_identical']} "
         f"({result['arrays']} arrays); metrics.jsonl losses identical: {result['metrics_losses_identical']}",
         f"- steps lost per kill after training began (start-up kills lose nothing): max {lost['max']}, "
-        f"mean {lost['mean']:.1f} (checkpoint_every {result['checkpoint_every']}; "
+        f"mean {lost['mean']:.1f} (checkpoint_every {result['checkpoint_every']}, "
+        f"{'asynchronous' if result.get('async_checkpoints', True) else 'synchronous'} saves; "
         f"{lost['over_checkpoint_every']} of {len(lost['per_kill'])} lost more): {lost['per_kill']}",
         f"- checkpoint disk use after each life (MiB): {', '.join(f'{x:.2f}' for x in mb)}",
         f"- kills that left an unfinished save behind: {result['unfinished_saves_seen_after_kills']}",
@@ -265,6 +272,8 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoint-every", type=int, default=5)
     parser.add_argument("--window", type=float, default=4.0, help="seconds: kill delays are drawn below this")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sync-checkpoints", action="store_true",
+                        help="train.async_checkpoints=false: each save finishes before the next step")
     parser.add_argument("--out", type=Path, default=Path("soak_out"))
     parser.add_argument("--recount", action="store_true",
                         help="only count the steps lost again from OUT/soak.json's lives and rewrite its reports")
@@ -278,6 +287,7 @@ def main(argv=None) -> int:
         comparison = {k: result[k] for k in ("bit_identical", "arrays", "different", "metrics_losses_identical")}
         result = summary(lives, comparison, {"command": result["command"], "steps": result["steps"],
                                              "checkpoint_every": result["checkpoint_every"],
+                                             "async_checkpoints": result.get("async_checkpoints", True),
                                              "seconds": result["seconds"]})
         write_reports(args.out, result, lives)
         return 0
@@ -286,14 +296,18 @@ def main(argv=None) -> int:
     shutil.rmtree(out / "killed", ignore_errors=True)
     shutil.rmtree(out / "straight", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
+    overrides = SYNC_OVERRIDES if args.sync_checkpoints else ()
     started = time.monotonic()
     lives = kill_loop(out / "killed", steps=args.steps, checkpoint_every=args.checkpoint_every, kills=kills,
-                      minutes=args.minutes, seed=args.seed, window=args.window, cache=out / "cache", logs=out / "logs")
-    straight_run(out / "straight", steps=args.steps, checkpoint_every=args.checkpoint_every, cache=out / "cache")
+                      minutes=args.minutes, seed=args.seed, window=args.window, cache=out / "cache", logs=out / "logs",
+                      overrides=overrides)
+    straight_run(out / "straight", steps=args.steps, checkpoint_every=args.checkpoint_every, cache=out / "cache",
+                 overrides=overrides)
     comparison = compare_final(out / "killed", out / "straight", args.steps)
     command = " ".join(["python", "-m", "experiments.soak_kills", *(sys.argv[1:] if argv is None else argv)])
     result = summary(lives, comparison, {"command": command, "steps": args.steps,
                                          "checkpoint_every": args.checkpoint_every,
+                                         "async_checkpoints": not args.sync_checkpoints,
                                          "seconds": time.monotonic() - started})
     write_reports(out, result, lives)
     return 0 if result["bit_identical"] and result["survived"] else 1

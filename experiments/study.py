@@ -37,10 +37,10 @@ from benchmarks.common import kitti_samples_dir
 
 WORLDS = ("synthetic", "kitti06")
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "a1")
-POSE_KEYS = ("rpe_trans", "rpe_rot", "ate_5frame", "ate")
+POSE_KEYS = ("rpe_trans", "rpe_rot", "snippet_ate", "ate")
 # The headline pose metric: the 5-frame ATE (scaled per snippet) averaged over the last two
 # held-out evaluations, so that one evaluation's oscillation does not decide a row.
-LAST_TWO = "ate_5frame_last2"
+LAST_TWO = "snippet_ate_last2"
 DERIVED_KEYS = (LAST_TWO,)
 HEADLINE = {"synthetic": ("abs_rel", "a1", "rpe_trans", "rpe_rot", LAST_TWO),
             "kitti06": ("rpe_rot", "rpe_trans", "ate", LAST_TWO)}
@@ -114,7 +114,7 @@ def kitti06_baselines(out: Path) -> dict[str, dict]:
 
 def _pose_entry(pose: dict) -> dict:
     return {"rpe_trans": pose["rpe_trans"], "rpe_rot": pose["rpe_rot"],
-            "ate_5frame": pose["snippet_ate"], "ate": pose["ate"]}
+            "snippet_ate": pose["snippet_ate"], "ate": pose["ate"]}
 
 
 def _curve(workdir: Path) -> list[dict]:
@@ -150,9 +150,7 @@ def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_conf
         raise RuntimeError(f"{workdir}: no held-out evaluation at step {steps}")
     final = curve[-1]
     depth = {k: final[f"eval/{k}"] for k in DEPTH_KEYS if f"eval/{k}" in final}
-    pose = {k: final[f"eval/{src}"] for k, src in (("rpe_trans", "rpe_trans"), ("rpe_rot", "rpe_rot"),
-                                                  ("ate_5frame", "snippet_ate"), ("ate", "ate"))
-            if f"eval/{src}" in final}
+    pose = {k: final[f"eval/{k}"] for k in POSE_KEYS if f"eval/{k}" in final}
     return {
         "row": row.name, "seed": seed, "world": world, "steps": steps,
         "seconds": json.loads(clock.read_text())["seconds"],
@@ -163,9 +161,20 @@ def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_conf
 
 # ------------------------------------------------------------------------------------ report
 
+# Keys of results.json written before the studies took hrjax's metric names.
+LEGACY_POSE_KEYS = {"ate_5frame": "snippet_ate"}
+
+
 def load_results(out: Path) -> list[dict]:
+    """OUT/results.json's entries, with legacy pose keys under their current names."""
     path = out / "results.json"
-    return json.loads(path.read_text()) if path.exists() else []
+    results = json.loads(path.read_text()) if path.exists() else []
+    for entry in results:
+        pose = entry.get("pose", {})
+        for old, new in LEGACY_POSE_KEYS.items():
+            if old in pose:
+                pose.setdefault(new, pose.pop(old))
+    return results
 
 
 def save_results(out: Path, results: list[dict]) -> None:

@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -59,6 +60,33 @@ def truncate(path, keep: int = 20) -> None:
 
 
 # --- checkpoints -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("asynchronous", [False, True])
+def test_synchronous_checkpoints_are_finished_when_the_next_step_starts(tmp_path, monkeypatch, asynchronous):
+    """train.async_checkpoints=false: every save is on disk, finished, before the loop goes on
+    (a kill then loses at most checkpoint_every steps); asynchronous saves are not waited for."""
+    finished_after_save = []
+    save = Checkpointer.save
+
+    def watched(self, state, **kwargs):
+        saved = save(self, state, **kwargs)
+        step = int(state.step)
+        finished_after_save.append((self.directory / str(step) / "_CHECKPOINT_METADATA").exists())
+        return saved
+
+    monkeypatch.setattr(Checkpointer, "save", watched)
+    if asynchronous:  # the async write then cannot finish before save() returns
+        import orbax.checkpoint as ocp
+
+        finalize = ocp.CheckpointManager._finalize
+        monkeypatch.setattr(ocp.CheckpointManager, "_finalize",
+                            lambda *a, **kw: (time.sleep(0.5), finalize(*a, **kw))[1])
+    run(tiny_config(4, async_checkpoints=asynchronous), tmp_path / "run")
+    assert len(finished_after_save) == 2  # steps 2 and 4
+    assert finished_after_save == [not asynchronous] * 2
+    with Checkpointer(tmp_path / "run") as checkpointer:
+        assert checkpointer.all_steps() == [2, 4]
+
 
 def test_a_damaged_newest_checkpoint_resumes_from_the_next_older(tmp_path, capsys):
     straight = run(tiny_config(6), tmp_path / "straight")
@@ -341,6 +369,26 @@ def test_merge_unreadable_keeps_this_hosts_reasons_and_adds_the_others():
     merged = merge_unreadable({5: "frame_5.png"}, np.array([[5, -1, -1], [2, 7, -1]]))
     assert merged == {5: "frame_5.png", 2: FOUND_BY_ANOTHER_HOST, 7: FOUND_BY_ANOTHER_HOST}
     assert merge_unreadable({}, np.full((2, 3), -1)) == {}
+
+
+def test_hosts_meet_at_a_barrier_with_its_name_and_a_long_timeout():
+    """Several hosts meet at the coordination service's barrier (gloo's first collective allows
+    them 30 s apart); a host the others never join gets an error naming the barrier."""
+    from hrjax.train.distributed import HOSTS_MEET_TIMEOUT_S, wait_for_hosts
+
+    calls = []
+    wait_for_hosts("hrjax/step-compiled@0", barrier=lambda **kw: calls.append(kw))
+    assert calls == [{"key": "hrjax/step-compiled@0", "timeout_ms": HOSTS_MEET_TIMEOUT_S * 1000}]
+    assert HOSTS_MEET_TIMEOUT_S >= 600  # a cold paper-scale compile on a CPU, not gloo's 30 s
+
+    def never_joined(**kw):
+        raise RuntimeError("DEADLINE_EXCEEDED: Barrier timed out")
+
+    with pytest.raises(HrjaxError) as info:
+        wait_for_hosts("hrjax/first-batch@5", 2.0, barrier=never_joined)
+    assert "'hrjax/first-batch@5'" in str(info.value) and "waited 2 s" in str(info.value)
+    assert "DEADLINE_EXCEEDED" in str(info.value)
+    wait_for_hosts("hrjax/alone@0")  # one process, no distributed client: nothing to wait for
 
 
 def test_training_skips_unreadable_frames_and_resumes_bit_identically(tmp_path, capsys):

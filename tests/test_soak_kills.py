@@ -28,3 +28,14 @@ def test_a_last_kill_without_a_following_life_has_no_count():
     lives = [life("train", 5, 12)]
     count_steps_lost(lives)
     assert "steps_lost" not in lives[0]
+
+
+def test_the_synchronous_soak_trains_with_synchronous_checkpoints(tmp_path):
+    from experiments.soak_kills import SYNC_OVERRIDES, train_command
+    from hrjax.config import load_config
+
+    command = train_command(tmp_path, 20, 5, SYNC_OVERRIDES)
+    overrides = command[command.index("--set") + 1:]
+    config = load_config("cpu_test", overrides)
+    assert not config.train.async_checkpoints and config.train.checkpoint_every == 5
+    assert load_config("cpu_test", train_command(tmp_path, 20, 5)[-2:]).train.async_checkpoints

@@ -62,7 +62,7 @@ def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
     entry = results[0]
     assert (entry["row"], entry["seed"], entry["world"], entry["steps"]) == ("stop_depth", 0, "synthetic", 2)
     assert set(entry["depth"]) == {"abs_rel", "sq_rel", "rmse", "a1"}
-    assert {"rpe_trans", "rpe_rot", "ate_5frame"} <= set(entry["pose"]) and entry["seconds"] > 0
+    assert {"rpe_trans", "rpe_rot", "snippet_ate"} <= set(entry["pose"]) and entry["seconds"] > 0
     assert [c["step"] for c in entry["curve"]] == [0, 1, 2]
     assert (out / "results_synthetic_2.md").is_file() and (out / "results_synthetic_2.png").is_file()
     capsys.readouterr()
@@ -167,14 +167,28 @@ def test_headline_pose_metric_averages_the_last_two_evaluations_and_failures_are
         curve = [{"step": 0, "eval/snippet_ate": 9.0}]
         curve += [{"step": 250 * (i + 1), "eval/snippet_ate": v} for i, v in enumerate(snippet_ates)]
         return {"row": "a", "seed": seed, "world": "synthetic", "steps": 1000, "curve": curve,
-                "depth": {}, "pose": {"rpe_trans": rpe_trans, "ate_5frame": snippet_ates[-1]}}
+                "depth": {}, "pose": {"rpe_trans": rpe_trans, "snippet_ate": snippet_ates[-1]}}
 
     results = [entry(0, [0.4, 0.3, 0.2, 0.1], 0.2), entry(1, [0.4, 0.3, 0.6, 0.8], 0.7)]
     table = study.summarize(results, ["a"], "synthetic", 1000)
     assert table["a"][study.LAST_TWO].values == pytest.approx([0.15, 0.7])  # steps 750 and 1000
-    assert table["a"]["ate_5frame"].values == pytest.approx([0.1, 0.8])
+    assert table["a"]["snippet_ate"].values == pytest.approx([0.1, 0.8])
     assert study.failures(results) == 1  # RPE translation above 0.5 m
     assert study.failures(results[:1]) == 0
+
+
+def test_results_written_with_the_old_pose_key_read_under_hrjax_s_name(tmp_path):
+    """Studies before the rename wrote the 5-frame ATE as ``ate_5frame``: their results.json
+    reads with ``snippet_ate`` (hrjax.eval's name), so their tables and resumes still work."""
+    old = {"row": "a", "seed": 0, "world": "synthetic", "steps": 1000, "curve": [], "depth": {},
+           "pose": {"rpe_trans": 0.1, "ate_5frame": 0.25}}
+    new = {**old, "seed": 1, "pose": {"rpe_trans": 0.2, "snippet_ate": 0.35}}
+    study.save_results(tmp_path, [old, new])
+    loaded = study.load_results(tmp_path)
+    assert [e["pose"] for e in loaded] == [{"rpe_trans": 0.1, "snippet_ate": 0.25},
+                                           {"rpe_trans": 0.2, "snippet_ate": 0.35}]
+    table = study.summarize(loaded, ["a"], "synthetic", 1000)
+    assert table["a"]["snippet_ate"].values == pytest.approx([0.25, 0.35])
 
 
 def test_kitti06_world_and_its_baselines(kitti_samples, tmp_path, monkeypatch):

@@ -177,6 +177,10 @@ class TrainConfig:
     log_every: int = 10
     eval_every: int = 0  # held-out evaluation every this many steps (0 = never), see DataConfig
     checkpoint_every: int = 1000
+    # Asynchronous saves write while the next steps run; a kill during one goes back to the
+    # checkpoint before it (up to checkpoint_every + one save's steps lost). False: each save
+    # finishes before the next step (at most checkpoint_every lost), at a save's time each.
+    async_checkpoints: bool = True
     keep_checkpoints: int = 3
     seed: int = 0
     # A step with a non-finite loss or gradient changes nothing (train/skipped_steps counts

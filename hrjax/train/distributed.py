@@ -141,6 +141,36 @@ def replicate(tree, mesh):
     return jax.tree.map(place, tree)
 
 
+# Long enough for the slowest host to compile a paper-scale step on a CPU.
+HOSTS_MEET_TIMEOUT_S = 3600
+
+
+def wait_for_hosts(name: str, timeout_s: float = HOSTS_MEET_TIMEOUT_S, *, barrier=None) -> None:
+    """Blocks until every process reaches the barrier ``name`` (unique per use); a no-op on one host.
+
+    The hosts meet through the coordination service and not through a device collective: gloo
+    gives the hosts 30 s to form a device clique at its first collective (its key-value lookups
+    have a fixed deadline), so a host that compiles its step or evaluates longer than the others
+    would make their first step fail. ``barrier(key=..., timeout_ms=...)`` defaults to Orbax's
+    barrier on the distributed client; tests pass one of threads.
+    """
+    import jax
+
+    if jax.process_count() == 1 and barrier is None:
+        return
+    if barrier is None:
+        from orbax.checkpoint import multihost
+
+        barrier = multihost.get_barrier_sync_fn()
+    try:
+        barrier(key=name, timeout_ms=int(timeout_s * 1000))
+    except Exception as err:  # the client raises JaxRuntimeError(DEADLINE_EXCEEDED ...)
+        raise HrjaxError(
+            f"host {jax.process_index()} waited {timeout_s:.0f} s at {name!r} for the other hosts "
+            f"({type(err).__name__}: {err})"
+        ) from err
+
+
 FOUND_BY_ANOTHER_HOST = "unreadable (found by another host)"
 
 

@@ -325,7 +325,7 @@ def train(
     model_fn: Callable[[], Any] | None = None,
     source=None,
     progress: bool = True,
-    async_checkpoints: bool = True,
+    async_checkpoints: bool | None = None,
     max_seconds: float | None = None,
     manage_host_memory: bool = False,
     clock: TrainClock | None = None,
@@ -339,6 +339,7 @@ def train(
       loss_fn, optimizer, model_fn, source: replace the objective, Adam, the HRModel built from
         ``config.model`` and the pair source of ``config.data`` (tests use small stand-ins).
       progress: show a tqdm bar (loss, steps per second) on stderr.
+      async_checkpoints: overrides ``train.async_checkpoints``.
       max_seconds: a time budget for the steps (the step's compilation included, held-out
         evaluations not): training stops after the step that exceeds it and checkpoints as at
         any exit. The learning-rate schedule (``optim.schedule``) anneals over the larger of the
@@ -363,7 +364,8 @@ def train(
     with contextlib.ExitStack() as stack:
         if chief:
             stack.enter_context(hold_workdir(workdir))
-        checkpointer = _open_checkpointer(workdir, config, async_checkpoints)
+        checkpointer = _open_checkpointer(
+            workdir, config, config.train.async_checkpoints if async_checkpoints is None else async_checkpoints)
         stack.callback(checkpointer.close)
         begun = _begin(config, optimizer, model_fn, checkpointer, mesh, chief)
         global_step = make_global_step(make_train_step(config, begun.graphdef, loss_fn=loss_fn,
@@ -412,8 +414,12 @@ def _run_steps(config: Config, begun: _Begun, global_step, batches: BatchIterato
     start, total = int(begun.state.step), int(config.train.num_steps)
     budget_start = clock()  # the budget includes the compilation
     budget = TimeBudget(clock, budget_start, max_seconds)
+    # Several hosts: met before the first collective (the first batch's exchange of unreadable
+    # frames) and again before the first step, whatever the chief evaluated or the compilers took.
+    dist.wait_for_hosts(f"hrjax/first-batch@{start}")
     steps = _Steps(begun.state, start, global_step, batches, mesh, saver.guard)
     steps.compile(manage_host_memory)
+    dist.wait_for_hosts(f"hrjax/step-compiled@{start}")
     bar = stack.enter_context(ProgressBar(start, total, max_seconds, budget_start, clock=clock)) if progress else None
     evaluations = [] if evaluation is None else evaluation.records
     logger = StepLogger(metrics_log, clock, start, bar, evaluations)
