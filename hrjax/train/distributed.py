@@ -152,7 +152,7 @@ def wait_for_hosts(name: str, timeout_s: float = HOSTS_MEET_TIMEOUT_S, *, barrie
     gives the hosts 30 s to form a device clique at its first collective (its key-value lookups
     have a fixed deadline), so a host that compiles its step or evaluates longer than the others
     would make their first step fail. ``barrier(key=..., timeout_ms=...)`` defaults to Orbax's
-    barrier on the distributed client; tests pass one of threads.
+    barrier on the distributed client; tests pass a stand-in.
     """
     import jax
 
