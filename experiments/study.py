@@ -48,6 +48,9 @@ HIGHER_IS_BETTER = ("a1",)
 # Pose outcomes are bimodal (a run learns the motion or does not): a run whose RPE translation
 # ends above this (metres per frame pair) is counted as a failure beside the means.
 FAILED_RPE_TRANS = 0.5
+# The other failure: a DepthNet left at the constant-depth error (0.435 on the synthetic test
+# drive; trained runs end at 0.14-0.28) while the pose may still learn, which the RPE rule misses.
+COLLAPSED_ABS_REL = 0.40
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,6 +215,11 @@ def failures(entries: list[dict]) -> int:
     return sum(1 for e in entries if e["pose"].get("rpe_trans", math.nan) > FAILED_RPE_TRANS)
 
 
+def depth_collapses(entries: list[dict]) -> int:
+    """Runs of a row whose held-out abs_rel ended above COLLAPSED_ABS_REL (flat depth maps)."""
+    return sum(1 for e in entries if e["depth"].get("abs_rel", math.nan) > COLLAPSED_ABS_REL)
+
+
 class Summary(NamedTuple):
     """One metric of one row over its seeds."""
 
@@ -285,12 +293,15 @@ def paired_comparison(table: dict, a: str, b: str, key: str) -> Paired | None:
 
 
 def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baselines: dict | None = None,
-             compare: Sequence[tuple[str, str]] = (), failed: dict[str, int] | None = None) -> str:
+             compare: Sequence[tuple[str, str]] = (), failed: dict[str, int] | None = None,
+             collapsed: dict[str, int] | None = None) -> str:
     keys = HEADLINE[world]
     lines = [f"### world `{world}`, {steps} steps: mean +- std [median] over seeds", "",
              f"`{LAST_TWO}`: the 5-frame ATE averaged over the last two held-out evaluations. Failures: "
-             f"runs whose RPE translation ends above {FAILED_RPE_TRANS} m.", "",
-             "| row | seeds | failures | " + " | ".join(keys) + " |", "|---" * (len(keys) + 3) + "|"]
+             f"runs whose RPE translation ends above {FAILED_RPE_TRANS} m"
+             + (f"; depth collapses: runs whose abs_rel ends above {COLLAPSED_ABS_REL}." if collapsed else "."), "",
+             "| row | seeds | failures | " + ("depth collapses | " if collapsed else "") + " | ".join(keys) + " |",
+             "|---" * (len(keys) + 3 + bool(collapsed)) + "|"]
     for name, metrics in table.items():
         n = max(m[2] for m in metrics.values())
         cells = []
@@ -302,7 +313,8 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
             else:
                 cells.append("-")
         count = (failed or {}).get(name)
-        lines.append(f"| `{name}` | {n} | {'-' if count is None else count} | " + " | ".join(cells) + " |")
+        flat = f"{collapsed.get(name, '-')} | " if collapsed else ""
+        lines.append(f"| `{name}` | {n} | {'-' if count is None else count} | {flat}" + " | ".join(cells) + " |")
     for name, pose in (baselines or {}).items():
         lines.append(f"| baseline: {name} | - | - | " + " | ".join(
             f"{pose[k]:.4f}" if k in pose else "-" for k in keys) + " |")
@@ -430,7 +442,9 @@ def write_report(out: Path, results: list[dict], rows: dict[str, Row], world: st
     table = summarize(results, names, world, steps)
     baselines = kitti06_baselines(out) if world == "kitti06" else None
     failed = {n: failures(_entries(results, n, world, steps)) for n in names}
-    text = markdown(table, world, steps, rows, baselines, compare, failed)
+    collapsed = ({n: depth_collapses(_entries(results, n, world, steps)) for n in names}
+                 if "abs_rel" in HEADLINE[world] else None)
+    text = markdown(table, world, steps, rows, baselines, compare, failed, collapsed)
     for key in ("abs_rel", "rpe_trans") if world == "synthetic" else ("rpe_trans", "rpe_rot"):
         curve = curve_markdown(results, names, world, steps, key)
         text += "\n" + curve if curve else ""

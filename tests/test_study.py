@@ -177,6 +177,21 @@ def test_headline_pose_metric_averages_the_last_two_evaluations_and_failures_are
     assert study.failures(results[:1]) == 0
 
 
+def test_a_flat_depth_net_counts_as_a_depth_collapse_even_when_the_pose_learned():
+    def entry(seed, abs_rel, rpe_trans):
+        return {"row": "a", "seed": seed, "world": "synthetic", "steps": 1000, "curve": [],
+                "depth": {"abs_rel": abs_rel}, "pose": {"rpe_trans": rpe_trans}}
+
+    # seed 1: the constant-depth error with a learned pose (equilibrium_weights, seed 1)
+    results = [entry(0, 0.16, 0.1), entry(1, 0.4354, 0.18), entry(2, 0.4354, 0.92)]
+    assert study.depth_collapses(results) == 2 and study.failures(results) == 1
+    table = study.summarize(results, ["a"], "synthetic", 1000)
+    rows = {"a": study.Row("a", (), "a row")}
+    text = study.markdown(table, "synthetic", 1000, rows, failed={"a": 1}, collapsed={"a": 2})
+    assert "| row | seeds | failures | depth collapses | abs_rel |" in text
+    assert "| `a` | 3 | 1 | 2 | " in text
+
+
 def test_results_written_with_the_old_pose_key_read_under_hrjax_s_name(tmp_path):
     """Studies before the rename wrote the 5-frame ATE as ``ate_5frame``: their results.json
     reads with ``snippet_ate`` (hrjax.eval's name), so their tables and resumes still work."""
