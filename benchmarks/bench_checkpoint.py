@@ -28,22 +28,19 @@ def state_bytes(state) -> int:
     return sum(np.asarray(x).nbytes for x in jax.tree.leaves(state))
 
 
-def time_saves(config, state, directory: Path, repeats: int, asynchronous: bool) -> list[float]:
-    """Seconds the caller waits per save (``save()`` returning); asynchronous saves are then
-    finished outside the timing, so each one starts with nothing in flight."""
+def time_save(config, state, directory: Path, asynchronous: bool) -> float:
+    """Seconds the caller waits for one save (``save()`` returning), after a first save that
+    creates the folders and warms Orbax up; each save starts with nothing in flight."""
     from hrjax.train.checkpoint import Checkpointer
 
-    waits = []
     with Checkpointer(directory, keep=2, async_save=asynchronous) as checkpointer:
-        for i in range(repeats + 1):  # the first save creates the folders and warms Orbax up
-            step_state = dataclasses.replace(state, step=jax.numpy.asarray(i + 1, jax.numpy.int32))
+        for step in (1, 2):
+            step_state = dataclasses.replace(state, step=jax.numpy.asarray(step, jax.numpy.int32))
             began = time.perf_counter()
-            checkpointer.save(step_state, data_position=i + 1, config=config)
+            checkpointer.save(step_state, data_position=step, config=config)
             waited = time.perf_counter() - began
             checkpointer.wait()
-            if i:
-                waits.append(waited)
-    return waits
+    return waited
 
 
 def main(argv=None) -> int:
@@ -66,8 +63,8 @@ def main(argv=None) -> int:
             # interleaved by repeat: sync, async, sync, ... share the machine's load alike
             sync, asyn = [], []
             for r in range(args.repeats):
-                sync += time_saves(config, state, Path(tmp) / f"sync{r}", 1, asynchronous=False)
-                asyn += time_saves(config, state, Path(tmp) / f"async{r}", 1, asynchronous=True)
+                sync.append(time_save(config, state, Path(tmp) / f"sync{r}", asynchronous=False))
+                asyn.append(time_save(config, state, Path(tmp) / f"async{r}", asynchronous=True))
         s, a = statistics.median(sync), statistics.median(asyn)
         print(f"| {name} | {state_bytes(state) / 2**20:.1f} | {s:.3f} | {a:.3f} | {s / a:.1f}x |", flush=True)
     return 0

@@ -316,7 +316,7 @@ def markdown(table: dict, world: str, steps: int, rows: dict[str, Row], baseline
         flat = f"{collapsed.get(name, '-')} | " if collapsed else ""
         lines.append(f"| `{name}` | {n} | {'-' if count is None else count} | {flat}" + " | ".join(cells) + " |")
     for name, pose in (baselines or {}).items():
-        lines.append(f"| baseline: {name} | - | - | " + " | ".join(
+        lines.append(f"| baseline: {name} | - | - | {'- | ' if collapsed else ''}" + " | ".join(
             f"{pose[k]:.4f}" if k in pose else "-" for k in keys) + " |")
     pairs = [(a, b) for a, b in compare if a in table and b in table]
     if pairs:
