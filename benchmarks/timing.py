@@ -126,8 +126,12 @@ def once(fn: Candidate) -> tuple[Any, float]:
 
 
 def _cpuinfo() -> tuple[str, set[str]]:
-    """(CPU model, instruction-set flags) from /proc/cpuinfo; ("", set()) where it is absent."""
-    model, flags = "", set()
+    """(CPU model, instruction-set flags) from /proc/cpuinfo; ("", set()) where it is absent.
+
+    On x86 the model carries the family and model numbers, which tell CPU generations apart
+    where the name does not (a virtual machine's "AMD EPYC" is a Zen 2, 3 or 4: family 23, 25
+    with model 1, 25 with model 17)."""
+    model, flags, numbers = "", set(), {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
@@ -137,10 +141,14 @@ def _cpuinfo() -> tuple[str, set[str]]:
                     model = value.strip()
                 elif not flags and key in ("flags", "features"):
                     flags = set(value.split())
-                if model and flags:
-                    break
+                elif key in ("cpu family", "model") and key not in numbers:
+                    numbers[key] = value.strip()
+                if not line.strip() and model:
+                    break  # the first processor's block is enough
     except OSError:  # not Linux
         pass
+    if model and len(numbers) == 2:
+        model += f", family {numbers['cpu family']} model {numbers['model']}"
     return model, flags
 
 

@@ -86,3 +86,27 @@ def test_kitti_samples_dir_reads_the_environment_then_the_shared_folder(monkeypa
     assert common.kitti_samples_dir() == tmp_path
     monkeypatch.delenv("HRJAX_KITTI_SAMPLES")
     assert common.kitti_samples_dir() == common.REPO_ROOT.parent / "shared" / "data" / "kitti_samples"
+
+
+def test_frameworks_alternate_one_worker_at_a_time_the_order_reversed_on_odd_rounds():
+    from benchmarks import bench_frameworks
+
+    calls = []
+
+    class FakeWorker:
+        def __init__(self, name, ms):
+            self.name, self.ms = name, ms
+
+        def run(self, steps):
+            calls.append(self.name)
+            return [self.ms] * steps
+
+    workers = {"jax": FakeWorker("jax", 30.0), "torch": FakeWorker("torch", 40.0)}
+    times = bench_frameworks.alternate(workers, rounds=3, steps=2, settle_s=0.0)
+    assert calls == ["jax", "torch", "torch", "jax", "jax", "torch"]
+    assert times == {"jax": [[30.0, 30.0]] * 3, "torch": [[40.0, 40.0]] * 3}
+    times["jax"][1] = [60.0, 60.0]  # a slow round: the paired per-round ratio shows it alone
+    row, note = bench_frameworks.summarise("M1@128x416", "4x128x416", times, {"jax": 1.0, "torch": 2.0})
+    assert row.hrjax_ms == 30.0 and row.reference_ms == 40.0 and row.ratio == 0.75
+    assert row.extra["round_ratios"] == [0.75, 1.5, 0.75]
+    assert "ratio 0.75" in note and "range 0.75-1.50" in note
