@@ -35,6 +35,12 @@ if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
 # Delete the folder to start cold; it holds a few MB per program.
 os.environ["JAX_COMPILATION_CACHE_DIR"] = str(suite_compilation_cache())
 os.environ["HRJAX_COMPILATION_CACHE"] = "0"
+# Every program is kept, not only those that took a second to compile (JAX's default): most of
+# the suite's programs compile in a fraction of a second each, many of them again and again
+# across tests, workers and runs (README: what it saves). JAX writes no program that holds a
+# Python host callback; the hrjax host callback names its function by a key
+# (tests/test_compilation_cache.py), so a loaded program calls this process's function.
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -44,6 +50,7 @@ from benchmarks.common import kitti_samples_dir  # noqa: E402
 if os.environ.get("HRJAX_TEST_OPTIMIZED") != "1":
     jax.config.update("jax_disable_most_optimizations", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def shared_folder(tmp_path_factory, name: str, build: Callable[[Path], None]) -> Path:
