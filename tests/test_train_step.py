@@ -52,18 +52,23 @@ def test_update_matches_nnx_and_optax_reference():
     reference.train()
     adam = optax.adam(1e-4, b1=0.9, b2=0.999)
     opt_state = adam.init(nnx.state(reference, nnx.Param))
+
+    @nnx.jit  # one program instead of every op compiled on its own; the model is updated in place
+    def reference_step(model, opt_state, batch, step):
+        def loss(model):
+            return tiny_loss(model, batch, jax.random.wrap_key_data(KEY), step)
+
+        (ref_loss, terms), grads = nnx.value_and_grad(loss, has_aux=True)(model)
+        params = nnx.state(model, nnx.Param)
+        updates, opt_state = adam.update(nnx.state(grads, nnx.Param), opt_state, params)
+        nnx.update(model, optax.apply_updates(params, updates))
+        return ref_loss, terms, opt_state
+
     for i in range(2):
         batch = batch_of(i)
         state, metrics = step(state, batch, KEY)
         ref_batch = dict(batch, example_index=jnp.arange(4))  # the global example indices
-
-        def loss(model):
-            return tiny_loss(model, ref_batch, jax.random.wrap_key_data(KEY), i)
-
-        (ref_loss, terms), grads = nnx.value_and_grad(loss, has_aux=True)(reference)
-        params = nnx.state(reference, nnx.Param)
-        updates, opt_state = adam.update(nnx.state(grads, nnx.Param), opt_state, params)
-        nnx.update(reference, optax.apply_updates(params, updates))
+        ref_loss, terms, opt_state = reference_step(reference, opt_state, ref_batch, i)
         np.testing.assert_allclose(metrics["loss"], ref_loss, rtol=1e-6)
         np.testing.assert_allclose(metrics["mse"], terms["mse"], rtol=1e-6)
     for ours, theirs in ((state.params, nnx.state(reference, nnx.Param)),
