@@ -44,9 +44,13 @@ class Worker:
         self.process = subprocess.Popen(
             [sys.executable, "-m", "benchmarks.framework_worker", framework, str(num_pose_nets), str(height),
              str(width)], cwd=REPO_ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        self.ready = self._reply()
-        if self.ready.get("modules") != [framework]:
-            raise RuntimeError(f"the {framework} worker holds {self.ready.get('modules')}, not {framework} alone")
+        try:
+            self.ready = self._reply()
+            if self.ready.get("modules") != [framework]:
+                raise RuntimeError(f"the {framework} worker holds {self.ready.get('modules')}, not {framework} alone")
+        except BaseException:
+            self.process.kill()
+            raise
 
     def _reply(self) -> dict:
         line = self.process.stdout.readline()
