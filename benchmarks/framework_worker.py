@@ -67,6 +67,8 @@ def main(argv=None) -> int:
         if command[0] != "run" or len(command) != 2:
             print(json.dumps({"error": f"unknown command {line.strip()!r}"}), flush=True)
             continue
+        # Timed here rather than with benchmarks.timing.interleaved: its blocker imports JAX,
+        # which the torch worker must not hold (``run`` already returns when the step is done).
         times = []
         for _ in range(int(command[1])):
             began = time.perf_counter()
