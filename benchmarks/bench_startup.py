@@ -1,6 +1,8 @@
-"""What JAX's persistent compilation cache does for the start of ``hrjax train``, its resume,
-``hrjax predict`` and ``hrjax demo``: wall time of each command with an empty cache, with the
-cache the first run filled, and with the cache off (``HRJAX_COMPILATION_CACHE=0``).
+"""What JAX's persistent compilation cache and hrjax's trace cache do for the start of ``hrjax
+train``, its resume, ``hrjax predict`` and ``hrjax demo``: wall time of each command with empty
+caches, with the caches the first run filled, with the compilation cache alone
+(``HRJAX_TRACE_CACHE=0``: every process traces its step) and with both off
+(``HRJAX_COMPILATION_CACHE=0``).
 
     python -m benchmarks.bench_startup [--config cpu_small] [--steps 2] [--json FILE]
 
@@ -43,34 +45,36 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         base = dict(os.environ)
         base.pop("JAX_COMPILATION_CACHE_DIR", None)
-        subprocess.run([sys.executable, "-m", "hrjax.kernels", "build"], env=dict(base, HRJAX_CACHE_DIR=str(tmp / "on")),
-                       check=True, capture_output=True)
-        subprocess.run([sys.executable, "-m", "hrjax.kernels", "build"], env=dict(base, HRJAX_CACHE_DIR=str(tmp / "off")),
-                       check=True, capture_output=True)
-        for mode in ("on", "off"):
-            env = dict(base, HRJAX_CACHE_DIR=str(tmp / mode), HRJAX_COMPILATION_CACHE="1" if mode == "on" else "0")
-            work = tmp / f"run_{mode}"
-            train = ["train", "--config", args.config, "--workdir", str(work), "--no-progress",
-                     "--set", "data.synthetic_frames=12", "data.synthetic_sequences=1"]
+        modes = {"on": {}, "compilation cache only": {"HRJAX_TRACE_CACHE": "0"}, "off": {"HRJAX_COMPILATION_CACHE": "0"}}
+        for index, (mode, switches) in enumerate(modes.items()):
+            folder = tmp / f"cache{index}"
+            subprocess.run([sys.executable, "-m", "hrjax.kernels", "build"], env=dict(base, HRJAX_CACHE_DIR=str(folder)),
+                           check=True, capture_output=True)
+            env = dict(base, HRJAX_CACHE_DIR=str(folder), HRJAX_COMPILATION_CACHE="1", **switches)
+            work = tmp / f"run{index}"
+            train = ["train", "--config", args.config, "--no-progress",
+                     "--set", "data.synthetic_frames=12", "data.synthetic_sequences=1", f"data.root={work}/synthetic"]
             times = {
-                "train (first start, empty cache)": run([*train, "--steps", str(args.steps)], env),
-                "train (resume)": run([*train, "--steps", str(2 * args.steps)], env),
+                "train (first start, empty cache)": run([*train, "--workdir", str(work), "--steps", str(args.steps)], env),
+                "train (the same run, another work directory)": run(
+                    [*train, "--workdir", str(tmp / f"again{index}"), "--steps", str(args.steps)], env),
+                "train (resume)": run([*train, "--workdir", str(work), "--steps", str(2 * args.steps)], env),
             }
             frames = work / "synthetic" / "sequences" / "00" / "image_2"
             predict = ["predict", "--checkpoint", str(work), "--images", str(frames), "--limit", "8",
-                       "--out", str(tmp / f"pred_{mode}"), "--no-progress"]
+                       "--out", str(tmp / f"pred{index}"), "--no-progress"]
             times["predict (first)"] = run(predict, env)
             times["predict (again)"] = run(predict, env)
             demo = ["demo", "--steps", str(args.steps), "--test-frames", "8", "--eval-every", "0", "--no-progress",
                     "--set", "data.synthetic_frames=10", "data.synthetic_sequences=1"]
-            times["demo (first)"] = run([*demo, "--workdir", str(tmp / f"demo1_{mode}")], env)
-            times["demo (another work directory)"] = run([*demo, "--workdir", str(tmp / f"demo2_{mode}")], env)
-            results[f"cache {mode}"] = times
-            print(f"cache {mode}: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()), flush=True)
-    keys = list(results["cache on"])
-    print("\n| command | cache on | cache off |\n|---|---|---|")
-    for key in keys:
-        print(f"| {key} | {results['cache on'][key]:.1f} s | {results['cache off'][key]:.1f} s |")
+            times["demo (first)"] = run([*demo, "--workdir", str(tmp / f"demo1_{index}")], env)
+            times["demo (another work directory)"] = run([*demo, "--workdir", str(tmp / f"demo2_{index}")], env)
+            results[f"caches {mode}"] = times
+            print(f"caches {mode}: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()), flush=True)
+    columns = list(results)
+    print("\n| command | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
+    for key in results[columns[0]]:
+        print(f"| {key} | " + " | ".join(f"{results[c][key]:.1f} s" for c in columns) + " |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
     return 0

@@ -181,7 +181,10 @@ ACCELERATOR_PATH_MODULES = {
 # keeps its place after these.
 COSTLIEST_MODULES = (
     # integration tier
-    "test_training_processes", "test_fault_injection", "test_learning", "test_cli_predict",
+    # test_learning second: the other worker's first file, so that the fault-injection runs,
+    # queued behind it, load the programs test_training_processes's one-device run compiled
+    # (cpu_test's) instead of compiling them at the same time.
+    "test_training_processes", "test_learning", "test_fault_injection", "test_cli_predict",
     "test_multidevice", "test_study", "test_compilation_cache", "test_stop_depth", "test_host_callback",
     "test_inference", "test_demo",
     # everyday tier

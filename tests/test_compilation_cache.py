@@ -1,6 +1,6 @@
-"""The persistent compilation cache: a second process loads the first one's programs, and
-programs with the C++ kernels and the host callback are safe to load (no address of another
-process is called)."""
+"""The persistent compilation cache: a second process loads the first one's programs (a second
+trainer also its traced step, hrjax.trace_cache), and programs with the C++ kernels and the host
+callback are safe to load (no address of another process is called)."""
 
 from __future__ import annotations
 
@@ -117,3 +117,28 @@ def test_one_name_stands_for_one_function():
     jax.jit(lambda x: host_callback(np.negative, shape, x, name="tests.one_name"))(x)
     with pytest.raises(ValueError, match="already stands for"):
         jax.jit(lambda x: host_callback(np.positive, shape, x, name="tests.one_name"))(x)
+
+
+@pytest.mark.integration  # two trainer processes
+def test_a_second_trainer_loads_the_traced_step_and_trains_alike(tmp_path, synthetic_world):
+    """hrjax.trace_cache: the first ``hrjax train`` exports its step, the second (another work
+    directory, the same step) runs the entry as it is, neither rewriting it nor adding one, and
+    logs the same losses. The suite's compilation cache serves both compiles."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", HRJAX_TRACE_CACHE_DIR=str(tmp_path / "traced"))
+    env.pop("XLA_FLAGS", None)
+
+    def train(name: str) -> list[dict]:
+        command = [sys.executable, "-m", "hrjax", "train", "--config", "cpu_test", "--workdir", str(tmp_path / name),
+                   "--steps", "2", "--no-progress", "--set", f"data.root={synthetic_world}"]
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900)
+        assert done.returncode == 0, done.stderr[-3000:]
+        return [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+
+    first = train("first")
+    (entry,) = (tmp_path / "traced").iterdir()
+    written = entry.stat()
+    second = train("second")
+    assert [p.name for p in (tmp_path / "traced").iterdir()] == [entry.name]
+    assert (entry.stat().st_ino, entry.stat().st_mtime_ns) == (written.st_ino, written.st_mtime_ns)
+    for a, b in zip(first, second, strict=True):
+        assert (a["step"], a["loss"], a["photometric"], a["augment"]) == (b["step"], b["loss"], b["photometric"], b["augment"])

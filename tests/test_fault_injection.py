@@ -1,8 +1,9 @@
 """Fault injection on the real command (`python -m hrjax train --config cpu_test`): kill -9 at
 random moments, a truncated newest checkpoint, a second trainer, a corrupt PNG, a NaN batch.
 
-Marked integration: minutes on 2 cores (every process starts JAX; the lives share a
-compilation cache, so only the first compiles). experiments/soak_kills.py is the long version.
+Marked integration: minutes on 2 cores (every process starts JAX; the lives share the
+compilation and trace caches, so only the first compiles and traces the step).
+experiments/soak_kills.py is the long version.
 """
 
 from __future__ import annotations

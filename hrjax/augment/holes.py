@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from hrjax.kernels.host_callback import host_callback
+from hrjax.kernels.host_callback import host_callback, provide
 
 
 def _window_reduce(x: jax.Array, size: int, op, pad_value) -> jax.Array:
@@ -196,6 +196,10 @@ def _telea_host(radius: int):
     return host
 
 
+TELEA_HOST_NAME = "hrjax.augment.telea_inpaint_host"
+provide(TELEA_HOST_NAME, _telea_host)  # a step loaded from hrjax.trace_cache finds it by name
+
+
 class TeleaFill(NamedTuple):
     image: jax.Array  # (H, W, C) hits unchanged, H3 Telea-filled, 0 elsewhere
     telea_ms: jax.Array  # () float32 host milliseconds of the inpainting, no gradient
@@ -218,7 +222,7 @@ def telea_fill(image: ArrayLike, hit: ArrayLike, fill: ArrayLike, radius: int = 
         jax.ShapeDtypeStruct((), jnp.float32),
     )
     painted, elapsed_ms = host_callback(_telea_host(radius), shapes, image, hit, fill,
-                                        name=f"hrjax.augment.telea_inpaint_host(radius={radius})")
+                                        name=f"{TELEA_HOST_NAME}(radius={radius})")
     filled = compose_fill(image, hit, fill, painted.astype(image.dtype))
     return TeleaFill(filled, jax.lax.stop_gradient(elapsed_ms))
 

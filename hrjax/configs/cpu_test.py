@@ -17,5 +17,7 @@ def get_config():
                         synthetic_frames=6, eval_frames=6),
         # The demo's rate: `hrjax demo` and `hrjax train` of this config compile one program.
         optim=OptimConfig(learning_rate=5e-4),
-        train=TrainConfig(batch_size=2, num_steps=2, log_every=1, checkpoint_every=2),
+        # Batch 4: it splits over the multi-host test's 2 x 2 devices, and the one-device runs
+        # that test compares with are the programs every other trainer of the suite loads.
+        train=TrainConfig(batch_size=4, num_steps=2, log_every=1, checkpoint_every=2),
     )

@@ -17,14 +17,17 @@ without one, the key is random per process, so a cached program can never reach 
 
 from __future__ import annotations
 
+import ast
+import contextlib
 import ctypes
 import functools
 import hashlib
 import math
 import secrets
 import sys
+import re
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import jax
 import numpy as np
@@ -131,8 +134,65 @@ def _registered_key(fn: Callable, name: str | None) -> int:
     return key
 
 
+# Named host functions that a program loaded without tracing (hrjax.trace_cache) may call: a
+# module that names its functions registers a factory for the name's prefix at import, so that
+# the name alone, read back from a cache entry, gives the function again.
+_FACTORIES: dict[str, Callable[..., Callable]] = {}
+_RECORDERS: list[list[str]] = []
+_NAME = re.compile(r"^([\w.]+)\((.*)\)$")
+
+
+def provide(prefix: str, factory: Callable[..., Callable]) -> None:
+    """Names ``prefix(k=v, ...)`` stand for ``factory(k=v, ...)`` (values are Python literals)."""
+    _FACTORIES[prefix] = factory
+
+
+def _from_name(name: str) -> Callable | None:
+    match = _NAME.match(name)
+    factory = _FACTORIES.get(match.group(1)) if match else None
+    if factory is None:
+        return None
+    try:
+        call = ast.parse(f"f({match.group(2)})", mode="eval").body
+        kwargs = {k.arg: ast.literal_eval(k.value) for k in call.keywords}
+    except (SyntaxError, ValueError):
+        return None
+    return None if call.args else factory(**kwargs)
+
+
+@contextlib.contextmanager
+def recording_names() -> Iterator[list[str]]:
+    """The names of the host functions that the programs traced inside the block call."""
+    names: list[str] = []
+    _RECORDERS.append(names)
+    try:
+        yield names
+    finally:
+        _RECORDERS.remove(names)
+
+
+def register_names(names) -> bool:
+    """Registers the named host functions ``names`` with the FFI handler, as tracing a program
+    that calls them would; False if a name has no factory (``provide``) or the kernels are
+    unavailable."""
+    if not names:
+        return True
+    if not ffi_available():
+        return False
+    for name in names:
+        fn = _NAMED.get(name) or _from_name(name)
+        if fn is None:
+            return False
+        _registered_key(fn, name)
+    return True
+
+
 def _ffi_callback(fn, results, *args, vmap_method, name):
     key = _registered_key(fn, name)
+    if name is not None:
+        for names in _RECORDERS:
+            if name not in names:
+                names.append(name)
     flat_results, tree = jax.tree.flatten(results)
     outputs = jax.ffi.ffi_call(TARGET, tuple(flat_results), vmap_method=vmap_method)(*args, key=np.int64(key))
     return jax.tree.unflatten(tree, pcast_like(list(outputs), args))

@@ -30,9 +30,9 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from hrjax import trace_cache, xla_options
 from hrjax import workdir as workdir_files
-from hrjax import xla_options
-from hrjax.config import Config
+from hrjax.config import Config, to_dict
 from hrjax.data import build_source
 from hrjax.data.pipeline import BatchIterator
 from hrjax.data.synthetic.worlds import ensure_training_world
@@ -358,6 +358,7 @@ def train(
     mesh = dist.make_data_mesh(num_devices)
     dist.check_telea_on_cpu_devices(config, mesh)
     dist.check_batch_split(config.train.batch_size, mesh)
+    stand_ins = loss_fn is not None or optimizer is not None or model_fn is not None
     optimizer = make_optimizer(config.optim) if optimizer is None else optimizer
     total = int(config.train.num_steps)
 
@@ -371,6 +372,11 @@ def train(
         global_step = make_global_step(make_train_step(config, begun.graphdef, loss_fn=loss_fn,
                                                        optimizer=optimizer), mesh,
                                        lr_scale=make_lr_scale(config))
+        if not stand_ins:  # the step is a function of the config alone: its trace can be kept
+            platform = mesh.devices.flat[0].platform
+            global_step = trace_cache.cached_step(
+                global_step, identity={"role": "hrjax.train.loop.train", "config": step_identity(config)},
+                platform=platform, jit=lambda fun: xla_options.jit(fun, platform=platform))
         if chief:
             workdir_files.write_config(workdir, config)
         source = build_source(config, workdir) if source is None else source
@@ -402,6 +408,27 @@ def train(
     return TrainResult(state, graphdef=begun.graphdef, step=step, final_loss=final_loss, metrics=last,
                        workdir=workdir, resumed_from=begun.resumed_from,
                        evaluations=[] if evaluation is None else evaluation.records)
+
+
+# Config fields that only the loop reads (paths, logging, checkpoints, the held-out drive): a
+# run that differs in them alone traces the same step.
+_LOOP_ONLY_FIELDS = {
+    "": ("name", "description"),
+    "data": ("root", "split_file", "sequences", "intrinsics_file", "num_threads", "synthetic_sequences",
+             "synthetic_frames", "synthetic_seed", "eval_frames", "eval_sequence", "eval_split_file",
+             "eval_gt_depths", "max_skipped"),
+    "train": ("log_every", "eval_every", "checkpoint_every", "async_checkpoints", "keep_checkpoints"),
+}
+
+
+def step_identity(config: Config) -> dict:
+    """``config`` as a dict without the fields that only the loop reads (the trace cache's key)."""
+    identity = to_dict(config)
+    for section, names in _LOOP_ONLY_FIELDS.items():
+        fields = identity[section] if section else identity
+        for name in names:
+            fields.pop(name)
+    return identity
 
 
 def _run_steps(config: Config, begun: _Begun, global_step, batches: BatchIterator, mesh, clock: TrainClock,
