@@ -181,11 +181,13 @@ ACCELERATOR_PATH_MODULES = {
 # keeps its place after these.
 COSTLIEST_MODULES = (
     # integration tier
-    # test_learning second: the other worker's first file, so that the fault-injection runs,
-    # queued behind it, load the programs test_training_processes's one-device run compiled
-    # (cpu_test's) instead of compiling them at the same time.
-    "test_training_processes", "test_learning", "test_fault_injection", "test_cli_predict",
-    "test_multidevice", "test_study", "test_compilation_cache", "test_stop_depth", "test_host_callback",
+    # While test_training_processes's four trainers start, the other worker runs files that
+    # train no cpu_test (test_multidevice .. test_host_callback, about 200 s), so that the
+    # fault-injection runs after them load the programs the one-device trainer compiled instead
+    # of compiling them at the same time. test_learning, 500 steps, after the four trainers:
+    # second in the list, it ran 1.7x longer beside them.
+    "test_training_processes", "test_multidevice", "test_stop_depth", "test_host_callback",
+    "test_fault_injection", "test_learning", "test_cli_predict", "test_study", "test_compilation_cache",
     "test_inference", "test_demo",
     # everyday tier
     "test_official_augmentation", "test_objective", "test_inverse_warp", "test_augment_loss",
