@@ -15,10 +15,10 @@ JAX's configuration, the ``HRJAX_*`` environment, the devices and the arguments'
 shardings and tree. A change of any of them is a miss and traces again; a stale entry is never
 run. An entry that cannot be read is a miss too.
 
-``HRJAX_TRACE_CACHE=0`` turns it off; ``HRJAX_TRACE_CACHE_DIR`` puts the entries elsewhere. It is used only where it can be: one process, on CPU,
-with the C++ kernels loaded (their FFI targets and the named host callbacks are registered
-again without tracing, ``hrjax.kernels.host_callback.register_names``); elsewhere the step is
-traced as before.
+``HRJAX_TRACE_CACHE=0`` turns it off; ``HRJAX_TRACE_CACHE_DIR`` puts the entries elsewhere.
+It is used only where it can be: one process, on CPU, with the C++ kernels loaded (their FFI
+targets and the named host callbacks are registered again without tracing,
+``hrjax.kernels.host_callback.register_names``); elsewhere the step is traced as before.
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ ENV_SWITCH = "HRJAX_TRACE_CACHE"
 ENV_FOLDER = "HRJAX_TRACE_CACHE_DIR"
 FOLDER_NAME = "hrjax-traced"
 FORMAT = 1
-# JAX settings that change how programs are cached, logged or compiled, not what tracing
-# produces (the devices are keyed on their own).
+# JAX settings that change how programs are cached or logged, not what tracing produces (the
+# devices are keyed on their own); the others are all in the key, relevant or not.
 _UNTRACED_SETTINGS = ("cache", "log", "explain", "timeout", "traceback", "dump", "profil", "mock", "platforms")
 _UNTRACED_ENV = ("HRJAX_CACHE_DIR", "HRJAX_COMPILATION_CACHE", ENV_SWITCH, ENV_FOLDER, "HRJAX_KITTI_SAMPLES")
 

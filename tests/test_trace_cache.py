@@ -187,3 +187,18 @@ def test_used_only_on_cpu_in_one_process_with_the_switch_on(monkeypatch, tmp_pat
         assert trace_cache.cached_step(step, identity={}, platform="cpu") is step
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.mark.skipif(not host_callback.ffi_available(), reason="the C++ kernels are not available")
+def test_the_telea_name_gives_the_function_that_tracing_registers():
+    """A process that loaded a step registers Telea by name; a program it traces afterwards
+    (telea_fill) must find the same function under that name, not a second one."""
+    from hrjax.augment import holes
+
+    name = f"{holes.TELEA_HOST_NAME}(radius=4)"
+    assert host_callback._from_name(name) is holes._telea_host(4)
+    assert host_callback.register_names([name])
+    image = jnp.zeros((8, 8, 3), jnp.float32)
+    hit = jnp.ones((8, 8), jnp.float32).at[3:5, 3:5].set(0.0)
+    filled = jax.jit(lambda i, h: holes.telea_fill(i, h, 1.0 - h, radius=4).image)(image, hit)
+    assert filled.shape == (8, 8, 3)

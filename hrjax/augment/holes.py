@@ -197,7 +197,9 @@ def _telea_host(radius: int):
 
 
 TELEA_HOST_NAME = "hrjax.augment.telea_inpaint_host"
-provide(TELEA_HOST_NAME, _telea_host)  # a step loaded from hrjax.trace_cache finds it by name
+# A step loaded from hrjax.trace_cache finds the function by its name. Called positionally, as
+# telea_fill does: functools.cache keys radius=3 apart from 3, and one name is one function.
+provide(TELEA_HOST_NAME, lambda radius: _telea_host(radius))
 
 
 class TeleaFill(NamedTuple):

@@ -23,9 +23,9 @@ import ctypes
 import functools
 import hashlib
 import math
+import re
 import secrets
 import sys
-import re
 import traceback
 from collections.abc import Callable, Iterator
 
