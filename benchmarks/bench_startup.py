@@ -1,7 +1,7 @@
 """What JAX's persistent compilation cache and hrjax's trace cache do for the start of ``hrjax
 train``, its resume, ``hrjax predict`` and ``hrjax demo``: wall time of each command with empty
-caches, with the caches the first run filled, with the compilation cache alone
-(``HRJAX_TRACE_CACHE=0``: every process traces its step) and with both off
+caches, with the caches the first run filled (``HRJAX_TRACE_CACHE=1``), with the compilation
+cache alone (the default: every process traces its step) and with both off
 (``HRJAX_COMPILATION_CACHE=0``).
 
     python -m benchmarks.bench_startup [--config cpu_small] [--steps 2] [--json FILE]
@@ -45,12 +45,13 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         base = dict(os.environ)
         base.pop("JAX_COMPILATION_CACHE_DIR", None)
-        modes = {"on": {}, "compilation cache only": {"HRJAX_TRACE_CACHE": "0"}, "off": {"HRJAX_COMPILATION_CACHE": "0"}}
+        modes = {"on": {"HRJAX_TRACE_CACHE": "1"}, "compilation cache only": {"HRJAX_TRACE_CACHE": "0"},
+                 "off": {"HRJAX_COMPILATION_CACHE": "0"}}
         for index, (mode, switches) in enumerate(modes.items()):
             folder = tmp / f"cache{index}"
             subprocess.run([sys.executable, "-m", "hrjax.kernels", "build"], env=dict(base, HRJAX_CACHE_DIR=str(folder)),
                            check=True, capture_output=True)
-            env = dict(base, HRJAX_CACHE_DIR=str(folder), HRJAX_COMPILATION_CACHE="1", **switches)
+            env = {**base, "HRJAX_CACHE_DIR": str(folder), "HRJAX_COMPILATION_CACHE": "1", **switches}
             work = tmp / f"run{index}"
             train = ["train", "--config", args.config, "--no-progress",
                      "--set", "data.synthetic_frames=12", "data.synthetic_sequences=1", f"data.root={work}/synthetic"]

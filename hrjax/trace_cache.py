@@ -15,7 +15,11 @@ JAX's configuration, the ``HRJAX_*`` environment, the devices and the arguments'
 shardings and tree. A change of any of them is a miss and traces again; a stale entry is never
 run. An entry that cannot be read is a miss too.
 
-``HRJAX_TRACE_CACHE=0`` turns it off; ``HRJAX_TRACE_CACHE_DIR`` puts the entries elsewhere.
+Off by default: ``HRJAX_TRACE_CACHE=1`` turns it on (the test suite does), and
+``HRJAX_TRACE_CACHE_DIR`` puts the entries elsewhere. On the idle 2-core machine a restart of
+the same run took 0.67-0.89x the time it took with the compilation cache alone, but a first
+start took 1.15-1.17x and a start that missed (a resume to more steps) 1.25-1.43x: XLA compiles
+the exported program more slowly than the traced one (docs/performance.md).
 It is used only where it can be: one process, on CPU, with the C++ kernels loaded (their FFI
 targets and the named host callbacks are registered again without tracing,
 ``hrjax.kernels.host_callback.register_names``); elsewhere the step is traced as before.
@@ -46,8 +50,8 @@ _UNTRACED_ENV = ("HRJAX_CACHE_DIR", "HRJAX_COMPILATION_CACHE", ENV_SWITCH, ENV_F
 
 
 def enabled_by_env() -> bool:
-    """False when ``HRJAX_TRACE_CACHE=0`` (or false / no / off)."""
-    return os.environ.get(ENV_SWITCH, "1").strip().lower() not in ("0", "false", "no", "off")
+    """True when ``HRJAX_TRACE_CACHE=1`` (or true / yes / on)."""
+    return os.environ.get(ENV_SWITCH, "0").strip().lower() in ("1", "true", "yes", "on")
 
 
 def folder() -> Path | None:

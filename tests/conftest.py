@@ -41,6 +41,9 @@ os.environ["HRJAX_COMPILATION_CACHE"] = "0"
 # Python host callback; the hrjax host callback names its function by a key
 # (tests/test_compilation_cache.py), so a loaded program calls this process's function.
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+# The trace cache (hrjax.trace_cache, off by default): the trainer processes of one run, such as
+# the fault-injection lives, load the traced step instead of tracing it again.
+os.environ["HRJAX_TRACE_CACHE"] = "1"
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

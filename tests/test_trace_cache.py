@@ -183,6 +183,8 @@ def test_used_only_on_cpu_in_one_process_with_the_switch_on(monkeypatch, tmp_pat
         assert trace_cache.usable("cpu") == host_callback.ffi_available()
         monkeypatch.setenv(trace_cache.ENV_SWITCH, "0")
         assert trace_cache.folder() is None and not trace_cache.usable("cpu")
+        monkeypatch.delenv(trace_cache.ENV_SWITCH)  # off unless asked for
+        assert trace_cache.folder() is None
         step = object()
         assert trace_cache.cached_step(step, identity={}, platform="cpu") is step
     finally:
