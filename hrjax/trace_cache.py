@@ -20,6 +20,7 @@ Off by default: ``HRJAX_TRACE_CACHE=1`` turns it on (the test suite does), and
 the same run took 0.67-0.89x the time it took with the compilation cache alone, but a first
 start took 1.15-1.17x and a start that missed (a resume to more steps) 1.25-1.43x: XLA compiles
 the exported program more slowly than the traced one (docs/performance.md).
+
 It is used only where it can be: one process, on CPU, with the C++ kernels loaded (their FFI
 targets and the named host callbacks are registered again without tracing,
 ``hrjax.kernels.host_callback.register_names``); elsewhere the step is traced as before.
