@@ -14,9 +14,10 @@ MODE "tiny": conv + BatchNorm stand-in with ``tiny_loss`` (random per-example we
   "pmap4_sgd"       jax.pmap of the same per-shard body on 4 devices;
   "sm4_sgd_nosync"  4 devices, per-device BatchNorm statistics (a control that must differ);
   "traces"          how often the per-shard body was traced for NUM_STEPS steps on 4 devices.
-MODE "objective": the HRModel (width 1/16, 2 PoseNets, 32x64) with hrjax.objective.total_loss,
-augmentation off (its poses are drawn per shard), "sm{1,2}_sgd", in float64: in float32 the two
-runs differ by reduction order alone by up to the float32 comparison's tolerance.
+MODE "objective": the HRModel (width 1/16, 2 PoseNets, 32x64, 2 scales) with
+hrjax.objective.total_loss, augmentation off (its poses are drawn per shard), "sm{1,2}_sgd", in
+float64: in float32 the two runs differ by reduction order alone by up to the float32
+comparison's tolerance.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _train_fixtures import TinyNet, tiny_loss  # noqa: E402
 
-from hrjax.config import Config, DataConfig, ModelConfig, TrainConfig  # noqa: E402
+from hrjax.config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig  # noqa: E402
 from hrjax.train.state import build_model, create_train_state, make_optimizer  # noqa: E402
 from hrjax.train.step import make_train_step, pmap_train_step, shard_train_step  # noqa: E402
 
@@ -148,6 +149,8 @@ def main(out_path: str, mode: str) -> None:
     else:
         config = Config(
             model=ModelConfig(width=1 / 16, num_pose_nets=2),
+            # Two scales take the coarse-scale upsampling path at half the compile of four.
+            loss=LossConfig(num_scales=2),
             data=DataConfig(height=32, width=64),
             train=TrainConfig(batch_size=BATCH),
         )

@@ -11,8 +11,8 @@ from flax import nnx
 class StandInPoseNet(nnx.Module):
     """Image statistics of the pair -> BatchNorm -> Linear -> (B, 6) small pose vector."""
 
-    def __init__(self, rngs: nnx.Rngs):
-        self.norm = nnx.BatchNorm(12, rngs=rngs)
+    def __init__(self, rngs: nnx.Rngs, axis_name: str | None = None):
+        self.norm = nnx.BatchNorm(12, axis_name=axis_name, rngs=rngs)
         self.linear = nnx.Linear(12, 6, rngs=rngs)
 
     def __call__(self, target, reference):
@@ -41,10 +41,12 @@ class StandInDepthNet(nnx.Module):
 
 
 class StandInModel(nnx.Module):
-    """An HRModel's interface (depth_net, two pose_nets, w_t, w_q) for objective.total_loss."""
+    """An HRModel's interface (depth_net, two pose_nets, w_t, w_q) for objective.total_loss;
+    ``axis_name`` synchronises the PoseNets' BatchNorms over that axis, as the train step's."""
 
-    def __init__(self, rngs: nnx.Rngs, w_t_init: float = 0.0, w_q_init: float = -3.0):
+    def __init__(self, rngs: nnx.Rngs, w_t_init: float = 0.0, w_q_init: float = -3.0,
+                 axis_name: str | None = None):
         self.depth_net = StandInDepthNet(rngs)
-        self.pose_nets = nnx.List([StandInPoseNet(rngs), StandInPoseNet(rngs)])
+        self.pose_nets = nnx.List([StandInPoseNet(rngs, axis_name), StandInPoseNet(rngs, axis_name)])
         self.w_t = nnx.Param(jnp.asarray(w_t_init))
         self.w_q = nnx.Param(jnp.asarray(w_q_init))

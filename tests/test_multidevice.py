@@ -142,7 +142,7 @@ def test_distributed_initialisation_only_when_asked(monkeypatch):
 
 @pytest.mark.integration  # compiles the full objective twice
 def test_objective_two_devices_reproduce_one(tmp_path):
-    """The real loss (both directions, 2 levels, 4 scales, masks) and the HRModel's BatchNorms:
+    """The real loss (both directions, 2 levels, 2 scales, masks) and the HRModel's BatchNorms:
     its batch means split evenly over shards, so 2 devices give the 1-device update. In float64
     (the worker's objective mode), so that reduction order alone cannot reach the tolerance."""
     result = run_worker(tmp_path, "objective")

@@ -164,12 +164,42 @@ def test_named_host_functions_are_recorded_and_registered_again_by_name(tmp_path
 def test_the_identity_leaves_out_what_only_the_loop_reads():
     base = load_config("cpu_test")
     loop_only = load_config("cpu_test", ["data.root=/elsewhere", "train.log_every=7", "train.checkpoint_every=9",
-                                         "train.eval_every=3", "data.num_threads=1", "data.eval_frames=9"])
+                                         "train.eval_every=3", "data.num_threads=1", "data.eval_frames=9",
+                                         "train.num_steps=1000"])
     assert step_identity(loop_only) == step_identity(base)
-    for override in ("train.num_steps=9", "model.width=0.125", "loss.num_scales=1", "augment.enabled=false",
-                     "optim.learning_rate=1e-3", "train.batch_size=2", "data.height=64", "train.seed=1"):
+    for override in ("model.width=0.125", "loss.num_scales=1", "augment.enabled=false", "optim.learning_rate=1e-3",
+                     "train.batch_size=2", "data.height=64", "train.seed=1", "augment.start_step=3"):
         assert step_identity(load_config("cpu_test", [override])) != step_identity(base), override
     assert dataclasses.asdict(base)["data"]["root"] == ""  # the config itself is untouched
+
+
+@pytest.mark.parametrize("overrides, same_step", [
+    ([], True),  # a constant rate, augmentation from step 0: the length is not in the step
+    (["augment.start_fraction=0.5"], False),  # starts at step 1 of 2, step 6 of 12
+    (["optim.schedule=cosine"], False),  # anneals over the length
+])
+def test_the_run_s_length_is_in_the_identity_exactly_where_it_is_in_the_step(overrides, same_step):
+    """The loop's step around stand-in networks, traced for a 2-step and a 12-step run: the
+    identities agree exactly when the jaxprs do (a new reader of train.num_steps in the step
+    would make them differ while the identities agree)."""
+    from _stand_ins import StandInModel
+    from flax import nnx
+
+    from hrjax.train.distributed import make_data_mesh
+    from hrjax.train.state import DATA_AXIS, make_lr_scale
+
+    def identity_and_jaxpr(num_steps: int) -> tuple[dict, str]:
+        config = load_config("cpu_test", [*overrides, f"train.num_steps={num_steps}", "augment.filler=diffuse",
+                                          "loss.num_scales=1"])
+        graphdef, state = create_train_state(config, model=StandInModel(nnx.Rngs(0), axis_name=DATA_AXIS))
+        step = make_global_step(make_train_step(config, graphdef), make_data_mesh(1), lr_scale=make_lr_scale(config))
+        image = jax.ShapeDtypeStruct((4, 32, 64, 3), jnp.float32)
+        batch = {"target": image, "reference": image, "K": jax.ShapeDtypeStruct((4, 3, 3), jnp.float32)}
+        return step_identity(config), str(step.trace(state, batch, np.float32(0.0)).jaxpr)
+
+    (identity_2, jaxpr_2), (identity_12, jaxpr_12) = identity_and_jaxpr(2), identity_and_jaxpr(12)
+    assert (jaxpr_2 == jaxpr_12) is same_step
+    assert (identity_2 == identity_12) is same_step
 
 
 def test_used_only_on_cpu_in_one_process_with_the_switch_on(monkeypatch, tmp_path):

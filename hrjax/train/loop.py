@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from hrjax import trace_cache, xla_options
+from hrjax.augment.term import augment_start_step
 from hrjax import workdir as workdir_files
 from hrjax.config import Config, to_dict
 from hrjax.data import build_source
@@ -422,12 +423,22 @@ _LOOP_ONLY_FIELDS = {
 
 
 def step_identity(config: Config) -> dict:
-    """``config`` as a dict without the fields that only the loop reads (the trace cache's key)."""
+    """``config`` as a dict without the fields that only the loop reads (the trace cache's key).
+
+    ``train.num_steps`` reaches the step in two places only: the augmentation's first step
+    (``augment_start_step``) and the length of a schedule other than "constant". The identity
+    holds those instead, so a resume to more steps, or a run of another length, traces the same
+    step (tests/test_trace_cache.py compares the two traces' jaxprs).
+    """
     identity = to_dict(config)
     for section, names in _LOOP_ONLY_FIELDS.items():
         fields = identity[section] if section else identity
         for name in names:
             fields.pop(name)
+    identity["train"].pop("num_steps")
+    identity["augment"]["first_step"] = augment_start_step(config)
+    if config.optim.schedule != "constant":
+        identity["optim"]["schedule_steps"] = config.train.num_steps
     return identity
 
 
