@@ -166,7 +166,8 @@ def kitti_samples() -> Path:
 # Modules whose code runs on the C++ kernels on CPU and on pure JAX on GPU/TPU: the README's test
 # command runs them a second time with HRJAX_CPU_KERNELS=0 (`pytest -m accelerator_path`), so
 # the code accelerators run is tested on every change too.
-# The warps' own tests take the ``implementation`` fixture instead and run both variants here.
+# The warps' own tests take the ``implementation`` fixture instead and run both variants here; a
+# test that names its implementation is not run again (the rerun would repeat it exactly).
 ACCELERATOR_PATH_MODULES = {
     "test_losses",
     "test_objective", "test_stop_depth", "test_refinement", "test_augment_holes", "test_augment_loss",
@@ -202,9 +203,15 @@ def _module_name(item) -> str:
     return item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else ""
 
 
+def _names_its_implementation(item) -> bool:
+    """The test runs one named implementation ("xla", "cpu_kernels"), whatever HRJAX_CPU_KERNELS says."""
+    callspec = getattr(item, "callspec", None)
+    return callspec is not None and isinstance(callspec.params.get("implementation"), str)
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if _module_name(item) in ACCELERATOR_PATH_MODULES:
+        if _module_name(item) in ACCELERATOR_PATH_MODULES and not _names_its_implementation(item):
             item.add_marker(pytest.mark.accelerator_path)
     rank = {name: i for i, name in enumerate(COSTLIEST_MODULES)}
     items.sort(key=lambda item: rank.get(_module_name(item), len(rank)))  # stable: a module's own order stays
