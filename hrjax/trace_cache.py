@@ -45,8 +45,11 @@ ENV_FOLDER = "HRJAX_TRACE_CACHE_DIR"
 FOLDER_NAME = "hrjax-traced"
 FORMAT = 1
 # JAX settings that change how programs are cached or logged, not what tracing produces (the
-# devices are keyed on their own); the others are all in the key, relevant or not.
-_UNTRACED_SETTINGS = ("cache", "log", "explain", "timeout", "traceback", "dump", "profil", "mock", "platforms")
+# devices are keyed on their own, so the CPU device count is left out: `hrjax train` sets it,
+# a process that calls train() leaves JAX's default); the others are all in the key, relevant
+# or not.
+_UNTRACED_SETTINGS = ("cache", "log", "explain", "timeout", "traceback", "dump", "profil", "mock", "platforms",
+                      "num_cpu_devices")
 _UNTRACED_ENV = ("HRJAX_CACHE_DIR", "HRJAX_COMPILATION_CACHE", ENV_SWITCH, ENV_FOLDER, "HRJAX_KITTI_SAMPLES")
 
 
@@ -88,10 +91,11 @@ def _signature(leaf: Any) -> list[str]:
     return [str(jax.numpy.shape(leaf)), str(jax.numpy.result_type(leaf)), repr(sharding)]
 
 
-def entry_key(identity: Mapping[str, Any], args: tuple) -> str:
-    """The hex key of a step of ``identity`` (JSON-able: what built the step) called on ``args``."""
+def key_parts(identity: Mapping[str, Any], args: tuple) -> dict[str, Any]:
+    """What the key of a step of ``identity`` (JSON-able: what built the step) called on
+    ``args`` hashes."""
     leaves, tree = jax.tree.flatten(args)
-    parts = {
+    return {
         "format": FORMAT,
         "identity": identity,
         "hrjax": source_digest(),
@@ -106,6 +110,14 @@ def entry_key(identity: Mapping[str, Any], args: tuple) -> str:
         "tree": str(tree),
         "args": [_signature(leaf) for leaf in leaves],
     }
+
+
+def entry_key(identity: Mapping[str, Any], args: tuple) -> str:
+    """The hex key of a step of ``identity`` called on ``args`` (``key_parts``, hashed)."""
+    return _digest(key_parts(identity, args))
+
+
+def _digest(parts: Mapping[str, Any]) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=repr).encode()).hexdigest()
 
 
@@ -120,7 +132,7 @@ def usable(platform: str) -> bool:
 def _write(path: Path, header: dict, blob: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(json.dumps(header).encode() + b"\n" + blob)
+    tmp.write_bytes(json.dumps(header, default=repr).encode() + b"\n" + blob)
     os.replace(tmp, path)  # readers see the whole entry or none
 
 
@@ -169,7 +181,8 @@ class CachedStep:
             return
         leaves, self._in_tree = jax.tree.flatten(args)
         self._state_tree = jax.tree.structure(args[0])
-        path = self._folder / entry_key(self._identity, args)
+        parts = key_parts(self._identity, args)
+        path = self._folder / _digest(parts)
         exported = self._load(path)
         self.loaded = exported is not None
         if exported is None:
@@ -180,6 +193,9 @@ class CachedStep:
                       file=sys.stderr, flush=True)
                 self._runner = self._step
                 return
+            # What the key was made of, less the arguments' long list: two entries that should
+            # have been one differ here.
+            header["key"] = {k: v for k, v in parts.items() if k not in ("args", "tree")}
             try:
                 _write(path, header, exported.serialize())
             except (OSError, ImportError) as err:  # no flatbuffers, a full disk: run it, keep nothing

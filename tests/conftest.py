@@ -185,10 +185,10 @@ ACCELERATOR_PATH_MODULES = {
 # keeps its place after these.
 COSTLIEST_MODULES = (
     # integration tier
-    # While test_training_processes's four trainers start, the other worker runs files that
+    # While test_training_processes's three trainers start, the other worker runs files that
     # train no cpu_test (test_multidevice .. test_host_callback, about 200 s), so that the
     # fault-injection runs after them load the programs the one-device trainer compiled instead
-    # of compiling them at the same time. test_learning, 500 steps, after the four trainers:
+    # of compiling them at the same time. test_learning, 500 steps, after the three trainers:
     # second in the list, it ran 1.7x longer beside them.
     "test_training_processes", "test_multidevice", "test_stop_depth", "test_host_callback",
     "test_fault_injection", "test_learning", "test_cli_predict", "test_study", "test_compilation_cache",

@@ -52,15 +52,17 @@ def test_ablation_rows_are_the_issue_s_table():
     assert equilibrium.augment == default.augment and equilibrium.loss == default.loss
 
 
-@pytest.mark.integration  # two tiny training runs
+@pytest.mark.integration  # a tiny training run
 def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
+    # The full method's row: on cpu_test it is cpu_test itself, so its step is the one the
+    # suite's other cpu_test trainers traced and compiled (the trace and compilation caches).
     out = tmp_path / "study"
-    args = ["--rows", "stop_depth", "--seeds", "0", "--steps", "2", "--eval-every", "1", "--out", str(out)]
+    args = ["--rows", "augmentation", "--seeds", "0", "--steps", "2", "--eval-every", "1", "--out", str(out)]
     assert ablation_main(args) == 0
     results = json.loads((out / "results.json").read_text())
     assert len(results) == 1
     entry = results[0]
-    assert (entry["row"], entry["seed"], entry["world"], entry["steps"]) == ("stop_depth", 0, "synthetic", 2)
+    assert (entry["row"], entry["seed"], entry["world"], entry["steps"]) == ("augmentation", 0, "synthetic", 2)
     assert set(entry["depth"]) == {"abs_rel", "sq_rel", "rmse", "a1"}
     assert {"rpe_trans", "rpe_rot", "snippet_ate"} <= set(entry["pose"]) and entry["seconds"] > 0
     assert [c["step"] for c in entry["curve"]] == [0, 1, 2]
@@ -73,7 +75,7 @@ def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
     # pose the study scored.
     assert ablation_levels.main(["--out", str(out)]) == 0
     (levels,) = json.loads((out / "levels_synthetic.json").read_text())
-    assert (levels["row"], levels["seed"], levels["step"]) == ("stop_depth", 0, 2)
+    assert (levels["row"], levels["seed"], levels["step"]) == ("augmentation", 0, 2)
     assert set(levels["levels"]) == {"1", "2"}
     for key in ("rpe_trans", "rpe_rot"):
         assert levels["levels"]["2"][key] == pytest.approx(entry["pose"][key], rel=1e-6)

@@ -153,6 +153,7 @@ def test_named_host_functions_are_recorded_and_registered_again_by_name(tmp_path
     (entry,) = tmp_path.iterdir()
     header, _ = trace_cache._read(entry)
     assert header["host_functions"] == [name]
+    assert header["key"]["identity"] == {"test": 1} and header["key"]["hrjax"] == trace_cache.source_digest()
     # what a fresh process does with the header: the name alone gives the function
     assert host_callback.register_names([name, "tests.trace_cache.scaled(factor=3.0)"])
     assert host_callback._NAMED["tests.trace_cache.scaled(factor=3.0)"](np.float32(1.0)) == 3.0
@@ -171,6 +172,14 @@ def test_the_identity_leaves_out_what_only_the_loop_reads():
                      "train.batch_size=2", "data.height=64", "train.seed=1", "augment.start_step=3"):
         assert step_identity(load_config("cpu_test", [override])) != step_identity(base), override
     assert dataclasses.asdict(base)["data"]["root"] == ""  # the config itself is untouched
+
+
+def test_the_key_holds_the_settings_that_change_a_trace_and_not_the_cpu_device_count():
+    """``hrjax train`` sets jax_num_cpu_devices, a process calling train() keeps JAX's default:
+    the same step on the same devices (which are in the key) must be one entry."""
+    settings = trace_cache.key_parts({}, ())["jax_config"]
+    assert "jax_enable_x64" in settings and "jax_default_matmul_precision" in settings
+    assert not any("num_cpu_devices" in name or "cache" in name for name in settings)
 
 
 @pytest.mark.parametrize("overrides, same_step", [

@@ -1,11 +1,11 @@
-"""``hrjax train`` as real processes: one device, two devices and two hosts of two devices each
-train alike; the command's output, resuming, and a model that does not fit the checkpoint.
+"""``hrjax train`` as real processes: one device and two hosts of two devices each train alike;
+the command's output, resuming, and a model that does not fit the checkpoint.
 
 The hosts meet through ``JAX_COORDINATOR_ADDRESS`` on 127.0.0.1 and run their collectives
 through gloo; every host enumerates the same global batches and loads its half of each, process 0
-writes the metrics, and the checkpoint they write together resumes in a single process. The
-augmentation's default (Telea) filler calls the host through ``hrjax.kernels.host_callback``:
-jax.pure_callback deadlocked a step on several CPU devices.
+writes the metrics, and the checkpoint they write together resumes in a single process on one
+device. The augmentation's default (Telea) filler calls the host through
+``hrjax.kernels.host_callback``: jax.pure_callback deadlocked a step on several CPU devices.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def command(workdir: Path, world: Path, *, steps: int = STEPS, devices: int = 1,
 
 def environment(**extra: str) -> dict:
     # The test run's compilation cache and unoptimised compiles come with os.environ
-    # (tests/conftest.py): a resume on two devices loads the program the two-device run compiled.
+    # (tests/conftest.py): a resume on one device loads the program the one-device run compiled.
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env.update(JAX_PLATFORMS="cpu", **extra)
     return env
@@ -112,14 +112,18 @@ def pairs_loaded(world: Path, host: int, hosts: int) -> set[int]:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, world):
-    """Four processes at once: one device (with the progress bar), two devices, and two hosts
-    with two devices each. {name: (work directory, CompletedProcess)}."""
+    """Three processes at once: one device (with the progress bar) and two hosts with two devices
+    each. {name: (work directory, CompletedProcess)}.
+
+    No one-process two-device run: each host is one (``--devices 2``, its two local devices in
+    the mesh), the batch reaches the devices through the same ``shard_batch``, and
+    tests/test_multidevice.py compares the real objective on one and two devices of one process
+    in float64."""
     assert 0 in pairs_loaded(world, 1, 2) and 0 not in pairs_loaded(world, 0, 2)
     base = tmp_path_factory.mktemp("processes")
     coordinator = f"127.0.0.1:{free_port()}"
     processes = {
         "one": start(command(base / "one", world, progress=True)),
-        "two": start(command(base / "two", world, devices=2)),
         **{f"host{i}": start(command(base / "hosts", world, devices=2),
                              JAX_COORDINATOR_ADDRESS=coordinator,
                              JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i)) for i in range(2)},
@@ -127,7 +131,7 @@ def runs(tmp_path_factory, world):
     done = finish(processes)
     for name, proc in done.items():
         assert proc.returncode == 0, f"{name}:\n{proc.stderr[-4000:]}"
-    workdirs = {"one": base / "one", "two": base / "two", "host0": base / "hosts", "host1": base / "hosts"}
+    workdirs = {"one": base / "one", "host0": base / "hosts", "host1": base / "hosts"}
     return {name: (workdirs[name], proc) for name, proc in done.items()}
 
 
@@ -151,25 +155,23 @@ def test_one_device_run_logs_checkpoints_and_prints_the_final_loss(runs):
     assert saved["augment"]["filler"] == "telea" and saved["model"]["num_pose_nets"] == 2
 
 
-@pytest.mark.parametrize("name", ["two", "host0"])
-def test_two_devices_and_two_hosts_train_like_one_device(runs, name):
+def test_two_hosts_of_two_devices_train_like_one_device(runs):
     one = metrics(runs["one"][0])
-    many = metrics(runs[name][0])
-    assert [m["step"] for m in many] == [m["step"] for m in one] == [1, 2]  # hosts: written once, by process 0
+    many = metrics(runs["host0"][0])
+    assert [m["step"] for m in many] == [m["step"] for m in one] == [1, 2]  # written once, by process 0
     for a, b in zip(one, many):
         for key in COMPARED:
-            assert b[key] == pytest.approx(a[key], rel=RTOL), (name, a["step"], key)
-        assert b["data/skipped"] == a["data/skipped"] == 1, (name, a["step"])  # the corrupt pair 0
-    if name == "host0":
-        assert "skipping example 0" in runs["host1"][1].stderr
-        assert "skipping example 0" not in runs["host0"][1].stderr
-    assert sorted(p.name for p in (runs[name][0] / "checkpoints").iterdir()) == ["2"]
+            assert b[key] == pytest.approx(a[key], rel=RTOL), (a["step"], key)
+        assert b["data/skipped"] == a["data/skipped"] == 1, a["step"]  # the corrupt pair 0
+    assert "skipping example 0" in runs["host1"][1].stderr
+    assert "skipping example 0" not in runs["host0"][1].stderr
+    assert sorted(p.name for p in (runs["host0"][0] / "checkpoints").iterdir()) == ["2"]
 
 
-def test_the_hosts_checkpoint_resumes_in_one_process(runs, tmp_path, world):
+def test_the_hosts_checkpoint_resumes_in_one_process_on_one_device(runs, tmp_path, world):
     workdir = tmp_path / "hosts"
     shutil.copytree(runs["host0"][0], workdir)
-    resumed = run(command(workdir, world, steps=3, devices=2))
+    resumed = run(command(workdir, world, steps=3))
     assert resumed.returncode == 0, resumed.stderr[-4000:]
     assert "resuming from step 2" in resumed.stderr
     assert [m["step"] for m in metrics(workdir)] == [1, 2, 3]
