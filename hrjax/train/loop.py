@@ -31,8 +31,8 @@ import jax
 import numpy as np
 
 from hrjax import trace_cache, xla_options
-from hrjax.augment.term import augment_start_step
 from hrjax import workdir as workdir_files
+from hrjax.augment.term import augment_start_step
 from hrjax.config import Config, to_dict
 from hrjax.data import build_source
 from hrjax.data.pipeline import BatchIterator
