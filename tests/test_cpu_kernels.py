@@ -250,3 +250,31 @@ def test_build_is_cached():
     mtime = os.stat(first).st_mtime_ns
     assert kernels.build() == first and os.stat(first).st_mtime_ns == mtime
     assert first.name.startswith("hrjax_kernels-") and first.suffix == ".so"
+
+
+def test_a_process_waiting_for_the_build_lock_says_which_process_holds_it(tmp_path, capfd):
+    """flock conflicts between two open files even in one process: the thread plays the second."""
+    import threading
+
+    from hrjax.kernels import loader
+
+    lock_path = tmp_path / "hrjax_kernels-test.lock"
+    entered = threading.Event()
+
+    def second_process():
+        with loader._exclusive(lock_path):
+            entered.set()
+
+    with loader._exclusive(lock_path):
+        assert lock_path.read_text() == str(os.getpid())
+        waiter = threading.Thread(target=second_process)
+        waiter.start()
+        said = ""
+        for _ in range(500):  # until the waiter has printed (and blocked), at most 5 s
+            said += capfd.readouterr().err
+            if "waiting for process" in said or entered.wait(0.01):
+                break
+        assert not entered.is_set(), "the lock did not exclude the second holder"
+        assert f"waiting for process {os.getpid()}, which holds {lock_path}" in said
+    waiter.join(timeout=10)
+    assert entered.is_set() and lock_path.read_text() == str(os.getpid())

@@ -112,8 +112,19 @@ def _exclusive(lock_path: Path):
     except ImportError:
         yield
         return
-    with open(lock_path, "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with open(lock_path, "a+") as lock:  # "a+": opening must not erase the holder's pid
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            # A build takes seconds; a longer wait means the holder is stopped or slow: say who.
+            lock.seek(0)
+            holder = lock.read().strip() or "unknown"
+            print(f"hrjax: waiting for process {holder}, which holds {lock_path} (it is building "
+                  "the CPU kernels)", file=sys.stderr, flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        lock.truncate(0)
+        lock.write(str(os.getpid()))
+        lock.flush()
         yield
 
 
