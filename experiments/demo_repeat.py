@@ -4,7 +4,8 @@ same demo with augmentation off, one run per seed, and the spread over seeds.
     python -m experiments.demo_repeat [--seeds 0 1 2] [--minutes 10] [--out docs/results/demo]
 
 Each run is the real command (``hrjax demo --workdir OUT/runs/<variant>/seed<S> --minutes M``,
-``--set train.seed=S``, plus ``augment.enabled=false`` for the second variant); a run whose
+``--set train.seed=S``, plus ``augment.enabled=false`` for the second variant, or a candidate
+configuration's overrides with ``--variants``); a run whose
 report.json exists is skipped, so an interrupted study resumes. ``OUT/summary.json`` holds every
 run's report (depth and pose of the untrained, trained and baseline models, the held-out
 evaluations during training, the steps trained), ``OUT/summary.md`` the table.
@@ -27,6 +28,12 @@ VARIANTS = {
     # further variants, run with --variants (not part of the default comparison)
     "augmentation_half": ["augment.probability=0.5"],  # the official code's --aug-prob 0.5
     "augmentation_bn_no_update": ["augment.posenet_batchnorm=batch_no_update"],
+    # candidates for the demo's configuration by accuracy per wall-clock minute (issue 30), each
+    # without augmentation (the study's control) and changing one thing of cpu_tiny
+    "off_cosine": ["augment.enabled=false", "optim.schedule=cosine"],
+    "off_width_0.125": ["augment.enabled=false", "model.width=0.125"],
+    "off_32x96": ["augment.enabled=false", "data.height=32", "data.width=96"],
+    "off_96x288": ["augment.enabled=false", "data.height=96", "data.width=288"],
 }
 DEFAULT_VARIANTS = ("augmentation_on", "augmentation_off")
 KEYS = ("abs_rel", "a1", "rpe_trans", "rpe_rot", "snippet_ate")

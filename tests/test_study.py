@@ -20,6 +20,17 @@ def test_every_row_builds_a_valid_config(module, base, tmp_path):
     assert len({json.dumps(to_dict(c), sort_keys=True) for c in configs.values()}) == len(configs)  # all differ
 
 
+def test_every_demo_variant_is_a_distinct_valid_demo_config():
+    from experiments import demo_repeat
+    from hrjax.commands.demo import DEMO_OVERRIDES
+
+    configs = {name: load_config("cpu_tiny", [*DEMO_OVERRIDES, *overrides])
+               for name, overrides in demo_repeat.VARIANTS.items()}
+    assert len({json.dumps(to_dict(c), sort_keys=True) for c in configs.values()}) == len(configs)
+    assert configs["augmentation_on"].augment.enabled and not configs["augmentation_off"].augment.enabled
+    assert (configs["off_96x288"].data.height, configs["off_96x288"].data.width) == (96, 288)
+
+
 def test_ablation_rows_are_the_issue_s_table():
     assert list(ablation.ROWS) == ["single_posenet", "all_depth_all_pose", "stop_depth", "augmentation",
                                    "three_posenets", "augmentation_absolute", "paper_order",
