@@ -75,7 +75,8 @@ def row_name(num_pose_nets: int, augment: bool) -> str:
 
 # name: (config, M, augmentation, height, width)
 NAMED_ROWS = {
-    "demo": ("cpu_tiny", 2, True, 64, 192),
+    "demo": ("cpu_tiny", 2, True, 64, 192),  # the full method at the demo's scale (issue 30's targets)
+    "demo_default": ("cpu_demo", 2, False, 64, 192),  # what `hrjax demo` trains since the augmentation study
     "M1@64x96": (CONFIG, 1, False, 64, 96),
     "M1@128x416": (CONFIG, 1, False, 128, 416),
 }

@@ -1,14 +1,14 @@
-"""``hrjax demo`` as a user runs it, several times: its defaults (augmentation on) against the
-same demo with augmentation off, one run per seed, and the spread over seeds.
+"""``hrjax demo`` as a user runs it, several times: with the paper's augmentation and without it
+(the demo's default since the augmentation study, docs/results.md section 4), one run per seed,
+and the spread over seeds.
 
-    python -m experiments.demo_repeat [--seeds 0 1 2] [--minutes 10] [--out docs/results/demo]
+    python -m experiments.demo_repeat [--seeds 0 1 2] [--minutes 10] [--variants V ...] [--out DIR]
 
-Each run is the real command (``hrjax demo --workdir OUT/runs/<variant>/seed<S> --minutes M``,
-``--set train.seed=S``, plus ``augment.enabled=false`` for the second variant, or a candidate
-configuration's overrides with ``--variants``); a run whose
-report.json exists is skipped, so an interrupted study resumes. ``OUT/summary.json`` holds every
-run's report (depth and pose of the untrained, trained and baseline models, the held-out
-evaluations during training, the steps trained), ``OUT/summary.md`` the table.
+Each run is the real command (``hrjax demo --workdir OUT/runs/<variant>/seed<S> --minutes M
+--set train.seed=S`` and the variant's overrides); a run whose report.json exists is skipped,
+so an interrupted study resumes. ``OUT/summary.json`` holds every run's report (depth and pose
+of the untrained, trained and baseline models, the held-out evaluations during training, the
+steps trained), ``OUT/summary.md`` the table.
 """
 
 from __future__ import annotations
@@ -22,12 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+# Every variant names augment.enabled, so that each means the same whatever the demo's default.
 VARIANTS = {
-    "augmentation_on": [],
+    "augmentation_on": ["augment.enabled=true"],
     "augmentation_off": ["augment.enabled=false"],
     # further variants, run with --variants (not part of the default comparison)
-    "augmentation_half": ["augment.probability=0.5"],  # the official code's --aug-prob 0.5
-    "augmentation_bn_no_update": ["augment.posenet_batchnorm=batch_no_update"],
+    "augmentation_half": ["augment.enabled=true", "augment.probability=0.5"],  # the official --aug-prob 0.5
+    "augmentation_bn_no_update": ["augment.enabled=true", "augment.posenet_batchnorm=batch_no_update"],
     # candidates for the demo's configuration by accuracy per wall-clock minute (issue 30), each
     # without augmentation (the study's control) and changing one thing of cpu_tiny
     "off_cosine": ["augment.enabled=false", "optim.schedule=cosine"],

@@ -29,7 +29,7 @@ SHIPPED = available_configs()
 
 def test_the_documented_configs_are_shipped():
     expected = {
-        "cpu_tiny", "cpu_small", "official_code", "paper_table3b_augmentation",
+        "cpu_demo", "cpu_tiny", "cpu_small", "official_code", "paper_table3b_augmentation",
         "paper_table3a_single_posenet", "paper_table3a_stop_depth", "paper_table3a_all_depth_all_pose",
         "paper_table3c_3_posenets", "paper_table3c_4_posenets",
     }

@@ -24,10 +24,14 @@ def test_every_demo_variant_is_a_distinct_valid_demo_config():
     from experiments import demo_repeat
     from hrjax.commands.demo import DEMO_OVERRIDES
 
-    configs = {name: load_config("cpu_tiny", [*DEMO_OVERRIDES, *overrides])
+    configs = {name: load_config("cpu_demo", [*DEMO_OVERRIDES, *overrides])
                for name, overrides in demo_repeat.VARIANTS.items()}
     assert len({json.dumps(to_dict(c), sort_keys=True) for c in configs.values()}) == len(configs)
     assert configs["augmentation_on"].augment.enabled and not configs["augmentation_off"].augment.enabled
+    # with augmentation the demo trains cpu_tiny, the paper's method; without it, the default
+    tiny, default = load_config("cpu_tiny", DEMO_OVERRIDES), load_config("cpu_demo", DEMO_OVERRIDES)
+    assert dataclasses.replace(configs["augmentation_on"], name="cpu_tiny", description=tiny.description) == tiny
+    assert dataclasses.replace(configs["augmentation_off"], description=default.description) == default
     assert (configs["off_96x288"].data.height, configs["off_96x288"].data.width) == (96, 288)
 
 

@@ -5,8 +5,9 @@
 1. renders the synthetic street: training drives into DIR/synthetic, a separate test drive
    (another world seed, never trained on) into DIR/synthetic_test;
 2. evaluates the freshly initialised model (the one training starts from), a constant-depth /
-   zero-motion baseline, trains for --minutes (cpu_tiny: quarter-width networks, M = 2
-   PoseNets, 6-DoF augmentation) and evaluates the trained model;
+   zero-motion baseline, trains for --minutes (cpu_demo: quarter-width networks, M = 2
+   PoseNets with stop_D, no augmentation; ``--set augment.enabled=true`` adds the paper's 6-DoF
+   augmentation, which did not help at this scale) and evaluates the trained model;
 3. writes DIR/report.md, DIR/report.json ({"depth": {"untrained", "trained", "baseline"},
    "pose": {...}, "evaluations": [...], "lowest": {...}}), DIR/depth.png, DIR/trajectory.png,
    DIR/loss.png and DIR/eval.png (the held-out metrics every --eval-every steps of training).
@@ -53,8 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training time budget in minutes (default 10)")
     parser.add_argument("--steps", type=int, metavar="N",
                         help="stop at this many training steps even if time is left (default: the time budget)")
-    parser.add_argument("--config", default="cpu_tiny", metavar="NAME",
-                        help="shipped config name or file (default cpu_tiny)")
+    parser.add_argument("--config", default="cpu_demo", metavar="NAME",
+                        help="shipped config name or file (default cpu_demo: cpu_tiny without augmentation)")
     parser.add_argument("--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                         help="override config values, e.g. data.height=32 data.synthetic_frames=10")
     parser.add_argument("--test-frames", type=int, default=60, metavar="N",
