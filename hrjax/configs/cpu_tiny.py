@@ -1,4 +1,6 @@
-"""A minutes-long CPU run: quarter-width networks at 64x192 on the synthetic world (demo, tests)."""
+"""A minutes-long CPU run of the full method: quarter-width networks at 64x192, synthetic world.
+
+The studies and tests train it; `hrjax demo` trains cpu_demo, the same without augmentation."""
 
 from hrjax.config import AugmentConfig, Config, DataConfig, ModelConfig, OptimConfig, TrainConfig
 
