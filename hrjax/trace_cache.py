@@ -112,12 +112,8 @@ def key_parts(identity: Mapping[str, Any], args: tuple) -> dict[str, Any]:
     }
 
 
-def entry_key(identity: Mapping[str, Any], args: tuple) -> str:
-    """The hex key of a step of ``identity`` called on ``args`` (``key_parts``, hashed)."""
-    return _digest(key_parts(identity, args))
-
-
 def _digest(parts: Mapping[str, Any]) -> str:
+    """The hex key of an entry: ``key_parts``, hashed."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=repr).encode()).hexdigest()
 
 
