@@ -8,7 +8,9 @@ Each run is the real command (``hrjax demo --workdir OUT/runs/<variant>/seed<S> 
 --set train.seed=S`` and the variant's overrides); a run whose report.json exists is skipped,
 so an interrupted study resumes. ``OUT/summary.json`` holds every run's report (depth and pose
 of the untrained, trained and baseline models, the held-out evaluations during training, the
-steps trained), ``OUT/summary.md`` the table.
+steps trained), ``OUT/summary.md`` the table and each variant against the demo's default paired
+by seed, ``OUT/curves.png`` every run's held-out abs_rel against its step. ``--report-only``
+rewrites those from the finished runs without training.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ VARIANTS = {
     "off_96x288": ["augment.enabled=false", "data.height=96", "data.width=288"],
 }
 DEFAULT_VARIANTS = ("augmentation_on", "augmentation_off")
+BASELINE_VARIANT = "augmentation_off"  # what hrjax demo trains by default (cpu_demo)
 KEYS = ("abs_rel", "a1", "rpe_trans", "rpe_rot", "snippet_ate")
 
 
@@ -83,22 +86,112 @@ def summarize(runs: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _value(report: dict, key: str) -> float:
+    if key == "steps":
+        return float(report["run"]["steps"])
+    source = "depth" if key in ("abs_rel", "a1") else "pose"
+    value = report[source]["trained"].get(key)
+    return math.nan if value is None else float(value)
+
+
+def paired_markdown(runs: dict, seeds: list[int]) -> str:
+    """Every variant against BASELINE_VARIANT, paired by seed (``runs[variant][i]`` is the run of
+    ``seeds[i]``): variant minus default, mean +- standard error, t against the two-sided 95 %
+    value and the seeds where the variant is better (for steps: more)."""
+    from experiments import study
+
+    table = {}
+    for variant, reports in runs.items():
+        table[variant] = {}
+        for key in ("steps", *KEYS):
+            by_seed = {seed: _value(r, key) for seed, r in zip(seeds, reports)}
+            by_seed = {seed: v for seed, v in by_seed.items() if math.isfinite(v)}
+            if by_seed:
+                table[variant][key] = study.Summary(float(np.mean(list(by_seed.values()))), math.nan,
+                                                    len(by_seed), list(by_seed.values()), list(by_seed))
+    others = [v for v in runs if v != BASELINE_VARIANT and table.get(v)]
+    if not table.get(BASELINE_VARIANT) or not others:
+        return ""
+    lines = [f"Paired by seed, each variant minus `{BASELINE_VARIANT}` (the demo's default): mean +- standard error "
+             "(t, seeds where the variant is better); **bold** where |t| exceeds the two-sided 95 % value.", "",
+             "| variant | steps | " + " | ".join(KEYS) + " |", "|---" * (len(KEYS) + 2) + "|"]
+    for variant in others:
+        cells = []
+        for key in ("steps", *KEYS):
+            result = (study.paired_comparison(table, BASELINE_VARIANT, variant, key)
+                      if key in table[variant] and key in table[BASELINE_VARIANT] else None)
+            if result is None:
+                cells.append("-")
+                continue
+            better = (sum(d > 0 for d in study.paired_differences(table, BASELINE_VARIANT, variant, key))
+                      if key == "steps" else result.better)
+            digits = 0 if key == "steps" else 4
+            cell = f"{result.mean:+.{digits}f} +- {result.se:.{digits}f} (t {result.t:+.2f}, {better}/{result.n})"
+            cells.append(f"**{cell}**" if result.significant else cell)
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(runs: dict, seeds: list[int], path: Path) -> None:
+    """Held-out abs_rel against the step, one line per run, one colour per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for index, (variant, reports) in enumerate(runs.items()):
+        for seed, report in zip(seeds, reports):
+            points = [(e["step"], e["eval/abs_rel"]) for e in report.get("evaluations", []) if "eval/abs_rel" in e]
+            if points:
+                ax.plot(*zip(*points), color=f"C{index}", marker=".", alpha=0.8,
+                        label=variant if seed == seeds[0] else None)
+    if runs and any(runs.values()):
+        baseline = next(r for reports in runs.values() for r in reports)["depth"]["baseline"]["abs_rel"]
+        ax.axhline(baseline, color="grey", linestyle="--", label="constant depth")
+    ax.set_xlabel("step")
+    ax.set_ylabel("held-out abs_rel")
+    ax.set_title(f"hrjax demo, seeds {seeds}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(out: Path, runs: dict, seeds: list[int], minutes: float) -> None:
+    (out / "summary.json").write_text(json.dumps(runs, indent=1) + "\n")
+    paired = paired_markdown(runs, seeds)
+    (out / "summary.md").write_text(f"# `hrjax demo --minutes {minutes:g}`, seeds {seeds}\n\n" + summarize(runs)
+                                    + ("\n" + paired if paired else ""))
+    plot_curves(runs, seeds, out / "curves.png")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(DEFAULT_VARIANTS))
     parser.add_argument("--out", default="docs/results/demo")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the summary from the finished runs")
     args = parser.parse_args(argv)
     out = Path(args.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
-    runs = {variant: [] for variant in args.variants}
-    for seed in args.seeds:
-        for variant in args.variants:
-            runs[variant].append(run_demo(out, variant, seed, args.minutes))
-            (out / "summary.json").write_text(json.dumps(runs, indent=1) + "\n")
-            (out / "summary.md").write_text(
-                f"# `hrjax demo --minutes {args.minutes:g}`, seeds {args.seeds}\n\n" + summarize(runs))
+    if args.report_only:
+        reports = {(v, s): out / "runs" / v / f"seed{s}" / "report.json" for v in args.variants for s in args.seeds}
+        missing = [str(path) for path in reports.values() if not path.exists()]
+        if missing:
+            print(f"demo_repeat: not finished: {', '.join(missing)}", file=sys.stderr)
+            return 2
+        runs = {v: [json.loads(reports[v, s].read_text()) for s in args.seeds] for v in args.variants}
+        write_report(out, runs, args.seeds, args.minutes)
+    else:
+        runs = {variant: [] for variant in args.variants}
+        for seed_index, seed in enumerate(args.seeds):
+            for variant in args.variants:
+                runs[variant].append(run_demo(out, variant, seed, args.minutes))
+                # the seeds whose runs are in: every variant has the earlier seeds, some this one
+                done = {v: r for v, r in runs.items() if r}
+                write_report(out, done, args.seeds[:seed_index + 1], args.minutes)
     print((out / "summary.md").read_text())
     return 0
 

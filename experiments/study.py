@@ -34,6 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from benchmarks.common import kitti_samples_dir
+from benchmarks.timing import machine
 
 WORLDS = ("synthetic", "kitti06")
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "a1")
@@ -129,6 +130,12 @@ def _curve(workdir: Path) -> list[dict]:
             for r in rows if any(k.startswith("eval/") for k in r)]
 
 
+def with_machine(machines: Sequence[str], here: str) -> list[str]:
+    """The machines of a run's attempts, in order, with this attempt's: ``here`` appended unless
+    the last attempt ran there too."""
+    return [*machines] if machines and machines[-1] == here else [*machines, here]
+
+
 def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_config: str,
             base_overrides: Sequence[str], eval_every: int) -> dict:
     """Trains and evaluates one (row, seed); returns its results.json entry."""
@@ -140,14 +147,19 @@ def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_conf
                  f"train.seed={seed}", f"train.num_steps={steps}", f"train.eval_every={eval_every}",
                  f"train.checkpoint_every={max(eval_every, 100)}", "train.keep_checkpoints=1"]
     config = load_config(base_config, overrides)
-    clock = workdir / "seconds.json"  # training time of earlier, interrupted attempts
-    before = json.loads(clock.read_text())["seconds"] if clock.exists() else 0.0
+    # The training time and the machines of earlier, interrupted attempts: a seed reproduces its
+    # run bit for bit on one CPU, not on another (the LR study's seed 2 on a Zen 3 and a Zen 4
+    # parted by step 250), so the entry names where each attempt ran.
+    clock = workdir / "seconds.json"
+    earlier = json.loads(clock.read_text()) if clock.exists() else {}
+    machines = with_machine(earlier.get("machines", []), machine())
     started = time.perf_counter()
     try:
         result = train(config, workdir, progress=sys.stderr.isatty())
     finally:
         clock.parent.mkdir(parents=True, exist_ok=True)
-        clock.write_text(json.dumps({"seconds": before + time.perf_counter() - started}))
+        clock.write_text(json.dumps({"seconds": earlier.get("seconds", 0.0) + time.perf_counter() - started,
+                                     "machines": machines}))
     curve = _curve(workdir)
     if not curve or curve[-1]["step"] != steps:
         raise RuntimeError(f"{workdir}: no held-out evaluation at step {steps}")
@@ -159,6 +171,7 @@ def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_conf
         "seconds": json.loads(clock.read_text())["seconds"],
         "depth": depth, "pose": pose, "curve": curve,
         "config": base_config, "overrides": list(row.overrides), "final_loss": result.final_loss,
+        "machines": machines,
     }
 
 
@@ -434,6 +447,28 @@ def plot_curves(results: list[dict], rows: Sequence[str], world: str, steps: int
     plt.close(fig)
 
 
+def machines_markdown(entries: list[dict]) -> str:
+    """Where the runs trained: each machine with its runs, and the runs that moved between
+    machines (a resumed run; its numbers are not bit-reproducible on either). Empty for results
+    written before runs recorded their machines."""
+    by_machine: dict[str, list[str]] = {}
+    moved = []
+    for e in entries:
+        machines = e.get("machines", [])
+        for name in dict.fromkeys(machines):
+            by_machine.setdefault(name, []).append(f"{e['row']} seed {e['seed']}")
+        if len(set(machines)) > 1:
+            moved.append(f"{e['row']} seed {e['seed']}")
+    if not by_machine:
+        return ""
+    lines = ["", "Machines (a run is bit-reproducible on its CPU only):", ""]
+    lines += [f"- {name}: {len(runs)} run{'s' * (len(runs) > 1)} ({', '.join(runs)})"
+              for name, runs in by_machine.items()]
+    if moved:
+        lines.append(f"- resumed on another machine: {', '.join(moved)}")
+    return "\n".join(lines) + "\n"
+
+
 def write_report(out: Path, results: list[dict], rows: dict[str, Row], world: str, steps: int,
                  compare: Sequence[tuple[str, str]] = (), title: str = "") -> None:
     names = [n for n in rows if _entries(results, n, world, steps)]
@@ -445,6 +480,7 @@ def write_report(out: Path, results: list[dict], rows: dict[str, Row], world: st
     collapsed = ({n: depth_collapses(_entries(results, n, world, steps)) for n in names}
                  if "abs_rel" in HEADLINE[world] else None)
     text = markdown(table, world, steps, rows, baselines, compare, failed, collapsed)
+    text += machines_markdown([e for n in names for e in _entries(results, n, world, steps)])
     for key in ("abs_rel", "rpe_trans") if world == "synthetic" else ("rpe_trans", "rpe_rot"):
         curve = curve_markdown(results, names, world, steps, key)
         text += "\n" + curve if curve else ""

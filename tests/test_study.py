@@ -9,6 +9,7 @@ import json
 
 import pytest
 
+from benchmarks.timing import machine
 from experiments import ablation, ablation_levels, lr_schedule, stability, study
 from hrjax.config import load_config, to_dict
 
@@ -33,6 +34,48 @@ def test_every_demo_variant_is_a_distinct_valid_demo_config():
     assert dataclasses.replace(configs["augmentation_on"], name="cpu_tiny", description=tiny.description) == tiny
     assert dataclasses.replace(configs["augmentation_off"], description=default.description) == default
     assert (configs["off_96x288"].data.height, configs["off_96x288"].data.width) == (96, 288)
+
+
+def _demo_report(steps, abs_rel, rpe_trans, curve):
+    metrics = {"a1": 0.8, "rpe_rot": 0.2, "snippet_ate": 0.02}
+    return {"run": {"steps": steps},
+            "depth": {"trained": {"abs_rel": abs_rel, "a1": metrics["a1"]}, "baseline": {"abs_rel": 0.435, "a1": 0.29}},
+            "pose": {"trained": {"rpe_trans": rpe_trans, "rpe_rot": metrics["rpe_rot"],
+                                 "snippet_ate": metrics["snippet_ate"]},
+                     "baseline": {"rpe_trans": 1.0, "rpe_rot": 0.49, "snippet_ate": 1.07}},
+            "evaluations": [{"step": 250 * i, "eval/abs_rel": v} for i, v in enumerate(curve)],
+            "lowest": {"step": 250, "eval/abs_rel": min(curve)}}
+
+
+def test_demo_study_pairs_each_variant_with_the_default_by_seed(tmp_path):
+    from experiments import demo_repeat
+
+    # seeds 3, 5, 7; the variant is better in abs_rel on seeds 3 and 5 (by 0.01, 0.03) and worse on
+    # 7 (by 0.02): mean -0.0067, differences' sd 0.0252, standard error 0.01453, t -0.46
+    default = [_demo_report(1500, a, 0.05, [0.43, 0.2, a]) for a in (0.15, 0.16, 0.14)]
+    variant = [_demo_report(1200 + d, a, r, [0.43, 0.25, a])
+               for d, a, r in ((0, 0.14, 0.08), (10, 0.13, 0.09), (20, 0.16, 0.07))]
+    runs = {"augmentation_on": variant, demo_repeat.BASELINE_VARIANT: default}
+    text = demo_repeat.paired_markdown(runs, [3, 5, 7])
+    (row,) = [line for line in text.splitlines() if line.startswith("| augmentation_on |")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "**-290 +- 6 (t -50.23, 0/3)**"  # steps: 300, 290, 280 fewer (sd 10); more is better
+    assert cells[2] == "-0.0067 +- 0.0145 (t -0.46, 2/3)"  # abs_rel: not bold, |t| < 4.30
+    assert cells[4] == "**+0.0300 +- 0.0058 (t +5.20, 0/3)**"  # rpe_trans worse by 0.03, 0.04, 0.02
+    assert demo_repeat.paired_markdown({demo_repeat.BASELINE_VARIANT: default}, [3, 5, 7]) == ""
+
+    out = tmp_path / "demo"
+    for variant_name, reports in runs.items():
+        for seed, report in zip([3, 5, 7], reports):
+            path = out / "runs" / variant_name / f"seed{seed}" / "report.json"
+            path.parent.mkdir(parents=True)
+            path.write_text(json.dumps(report))
+    args = ["--seeds", "3", "5", "7", "--variants", "augmentation_on", "augmentation_off", "--out", str(out)]
+    assert demo_repeat.main([*args, "--report-only"]) == 0
+    assert (out / "curves.png").stat().st_size > 0 and "| augmentation_on |" in (out / "summary.md").read_text()
+    assert json.loads((out / "summary.json").read_text()) == runs
+    (out / "runs" / "augmentation_on" / "seed7" / "report.json").unlink()
+    assert demo_repeat.main([*args, "--report-only"]) == 2  # an unfinished run, named, trains nothing
 
 
 def test_ablation_rows_are_the_issue_s_table():
@@ -81,6 +124,7 @@ def test_a_run_is_recorded_once_and_skipped_when_repeated(tmp_path, capsys):
     assert set(entry["depth"]) == {"abs_rel", "sq_rel", "rmse", "a1"}
     assert {"rpe_trans", "rpe_rot", "snippet_ate"} <= set(entry["pose"]) and entry["seconds"] > 0
     assert [c["step"] for c in entry["curve"]] == [0, 1, 2]
+    assert entry["machines"] == [machine()]
     assert (out / "results_synthetic_2.md").is_file() and (out / "results_synthetic_2.png").is_file()
     capsys.readouterr()
     assert ablation_main(args) == 0
@@ -207,6 +251,25 @@ def test_a_flat_depth_net_counts_as_a_depth_collapse_even_when_the_pose_learned(
     text = study.markdown(table, "synthetic", 1000, rows, failed={"a": 1}, collapsed={"a": 2})
     assert "| row | seeds | failures | depth collapses | abs_rel |" in text
     assert "| `a` | 3 | 1 | 2 | " in text
+
+
+def test_the_report_names_each_run_s_machines_and_the_runs_that_moved_between_them():
+    def entry(row, seed, machines):
+        return {"row": row, "seed": seed, "machines": machines}
+
+    zen3 = "AMD EPYC, family 25 model 1 (AVX2 yes, AVX-512 no)"
+    zen4 = "AMD EPYC, family 25 model 17 (AVX2 yes, AVX-512 yes)"
+    text = study.machines_markdown([entry("a", 0, [zen3]), entry("a", 1, [zen3, zen4]), entry("b", 0, [zen4])])
+    assert f"- {zen3}: 2 runs (a seed 0, a seed 1)" in text
+    assert f"- {zen4}: 2 runs (a seed 1, b seed 0)" in text
+    assert "- resumed on another machine: a seed 1" in text
+    assert "resumed" not in study.machines_markdown([entry("a", 0, [zen4]), entry("a", 1, [zen4])])
+    assert study.machines_markdown([{"row": "a", "seed": 0}]) == ""  # results from before the field
+    # a run's attempts: resumed on the same machine, then on another, then back
+    assert study.with_machine([], zen3) == [zen3]
+    assert study.with_machine([zen3], zen3) == [zen3]
+    assert study.with_machine([zen3], zen4) == [zen3, zen4]
+    assert study.with_machine([zen3, zen4], zen3) == [zen3, zen4, zen3]
 
 
 def test_results_written_with_the_old_pose_key_read_under_hrjax_s_name(tmp_path):
