@@ -1,5 +1,6 @@
-"""The studies' plumbing (experiments/study.py, ablation.py, stability.py): every row builds, a run
-writes its results.json entry, a repeated command skips finished runs; the kitti06 world stages
+"""The studies' plumbing (experiments/study.py, ablation.py, stability.py, lr_schedule.py,
+demo_repeat.py): every row builds, a run writes its results.json entry with its machine, a
+repeated command skips finished runs, the reports pair rows by seed; the kitti06 world stages
 the real KITTI frames and its baselines reproduce the numbers quoted for them."""
 
 from __future__ import annotations
