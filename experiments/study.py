@@ -148,8 +148,8 @@ def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_conf
                  f"train.checkpoint_every={max(eval_every, 100)}", "train.keep_checkpoints=1"]
     config = load_config(base_config, overrides)
     # The training time and the machines of earlier, interrupted attempts: a seed reproduces its
-    # run bit for bit on one CPU, not on another (the LR study's seed 2 on a Zen 3 and a Zen 4
-    # parted by step 250), so the entry names where each attempt ran.
+    # run bit for bit on one machine, not on another (the LR study's seed 2 on a Zen 3 and a Zen 4
+    # parted by step 250), so the entry names where each attempt ran, jax versions included.
     clock = workdir / "seconds.json"
     earlier = json.loads(clock.read_text()) if clock.exists() else {}
     machines = with_machine(earlier.get("machines", []), machine())
