@@ -70,8 +70,7 @@ def summarize(runs: dict) -> str:
             continue
         cells = []
         for key in KEYS:
-            source = "depth" if key in ("abs_rel", "a1") else "pose"
-            mean, std = _mean_std([r[source]["trained"].get(key) for r in reports])
+            mean, std = _mean_std([_value(r, key) for r in reports])
             cells.append(f"{mean:.4f} +- {std:.4f}" if not math.isnan(std) else f"{mean:.4f}")
         steps = "/".join(str(r["run"]["steps"]) for r in reports)
         # "lowest" (the report's key since 2026-12-21; "best" before): on the test drive, a diagnostic
@@ -97,7 +96,7 @@ def _value(report: dict, key: str) -> float:
 def paired_markdown(runs: dict, seeds: list[int]) -> str:
     """Every variant against BASELINE_VARIANT, paired by seed (``runs[variant][i]`` is the run of
     ``seeds[i]``): variant minus default, mean +- standard error, t against the two-sided 95 %
-    value and the seeds where the variant is better (for steps: more)."""
+    value and the seeds where the variant is better (for steps: more, study.HIGHER_IS_BETTER)."""
     from experiments import study
 
     table = {}
@@ -123,10 +122,9 @@ def paired_markdown(runs: dict, seeds: list[int]) -> str:
             if result is None:
                 cells.append("-")
                 continue
-            better = (sum(d > 0 for d in study.paired_differences(table, BASELINE_VARIANT, variant, key))
-                      if key == "steps" else result.better)
             digits = 0 if key == "steps" else 4
-            cell = f"{result.mean:+.{digits}f} +- {result.se:.{digits}f} (t {result.t:+.2f}, {better}/{result.n})"
+            cell = (f"{result.mean:+.{digits}f} +- {result.se:.{digits}f} (t {result.t:+.2f}, "
+                    f"{result.better}/{result.n})")
             cells.append(f"**{cell}**" if result.significant else cell)
         lines.append(f"| {variant} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -45,7 +45,7 @@ LAST_TWO = "snippet_ate_last2"
 DERIVED_KEYS = (LAST_TWO,)
 HEADLINE = {"synthetic": ("abs_rel", "a1", "rpe_trans", "rpe_rot", LAST_TWO),
             "kitti06": ("rpe_rot", "rpe_trans", "ate", LAST_TWO)}
-HIGHER_IS_BETTER = ("a1",)
+HIGHER_IS_BETTER = ("a1", "steps")  # steps: the demo study's steps trained in its time budget
 # Pose outcomes are bimodal (a run learns the motion or does not): a run whose RPE translation
 # ends above this (metres per frame pair) is counted as a failure beside the means.
 FAILED_RPE_TRANS = 0.5
@@ -461,7 +461,7 @@ def machines_markdown(entries: list[dict]) -> str:
             moved.append(f"{e['row']} seed {e['seed']}")
     if not by_machine:
         return ""
-    lines = ["", "Machines (a run is bit-reproducible on its CPU only):", ""]
+    lines = ["", "Machines (a run is bit-reproducible on its machine only):", ""]
     lines += [f"- {name}: {len(runs)} run{'s' * (len(runs) > 1)} ({', '.join(runs)})"
               for name, runs in by_machine.items()]
     if moved:
