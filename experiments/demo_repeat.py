@@ -34,6 +34,9 @@ VARIANTS = {
     # candidates for the demo's configuration by accuracy per wall-clock minute (issue 30), each
     # without augmentation (the study's control) and changing one thing of cpu_tiny
     "off_cosine": ["augment.enabled=false", "optim.schedule=cosine"],
+    # the constant rate for three quarters of the budget, then the cosine: the 1000-step LR runs
+    # annealed too early (docs/results.md section 5)
+    "off_late_cosine": ["augment.enabled=false", "optim.schedule=cosine", "optim.decay_start=0.75"],
     "off_width_0.125": ["augment.enabled=false", "model.width=0.125"],
     "off_32x96": ["augment.enabled=false", "data.height=32", "data.width=96"],
     "off_96x288": ["augment.enabled=false", "data.height=96", "data.width=288"],

@@ -158,6 +158,8 @@ def test_bad_overrides_name_the_key(override, fragment):
     ("optim.schedule=exponential", "optim.schedule"),
     ("optim.final_fraction=1.5", "optim.final_fraction"),
     ("optim.final_fraction=-0.1", "optim.final_fraction"),
+    ("optim.decay_start=1.0", "optim.decay_start"),
+    ("optim.decay_start=-0.2", "optim.decay_start"),
 ])
 def test_invalid_values_are_rejected_naming_the_key(override, key):
     with pytest.raises(HrjaxError) as info:
@@ -182,7 +184,7 @@ def test_the_schedule_choices_and_its_clash_with_the_step_decay_are_one_line_err
 
 def test_a_config_json_from_before_the_schedule_reads_as_constant():
     data = to_dict(Config())
-    for key in ("schedule", "final_fraction"):
+    for key in ("schedule", "final_fraction", "decay_start"):
         del data["optim"][key]
     assert from_dict(data).optim == Config().optim and Config().optim.schedule == "constant"
 

@@ -46,6 +46,22 @@ def test_schedule_scale_is_the_closed_form_clipped(schedule, final):
         assert float(got[1]) == 1.0 and float(got[7]) == pytest.approx(final, abs=1e-7)
 
 
+@pytest.mark.parametrize("schedule", ["constant", "cosine", "linear"])
+def test_decay_start_holds_the_full_rate_then_runs_the_schedule_over_the_rest(schedule):
+    start, final = 0.75, 0.1
+    optim = OptimConfig(schedule=schedule, final_fraction=final, decay_start=start)
+    got = np.asarray(jax.jit(lambda p: schedule_scale(optim, p))(PS))
+    # the closed form on the remapped fraction, computed here in float64
+    remapped = np.clip((np.clip(PS.astype(np.float64), 0, 1) - start) / (1 - start), 0, 1)
+    np.testing.assert_allclose(got, reference_scale(schedule, final, remapped), rtol=1e-6, atol=1e-7)
+    before = np.clip(PS, 0, 1) <= start
+    assert np.all(got[before] == 1.0)
+    if schedule != "constant":
+        assert np.all(got[~before] < 1.0) and float(got[7]) == pytest.approx(final, abs=1e-7)
+        # p = 0.9 is 60 % of the way through the decay, not 90 %
+        assert float(got[6]) != pytest.approx(float(reference_scale(schedule, final, PS[6:7])[0]), abs=1e-3)
+
+
 def test_schedule_scale_rejects_an_unknown_schedule():
     with pytest.raises(ValueError, match="'step'"):
         schedule_scale(dataclasses.replace(OptimConfig(), schedule="step"), 0.5)

@@ -165,8 +165,11 @@ class OptimConfig:
     # train.num_steps and, under a time budget, training seconds / max_seconds): "constant";
     # "cosine" lr * (f + (1 - f) (1 + cos(pi p)) / 2); "linear" lr * (1 - (1 - f) p), where
     # f = final_fraction is the rate at the end of the budget as a fraction of learning_rate.
+    # decay_start = s holds the full rate until p = s and runs the schedule over the rest, on
+    # (p - s) / (1 - s): a constant rate that anneals over the last 1 - s of the budget.
     schedule: str = "constant"
     final_fraction: float = 0.0
+    decay_start: float = 0.0
     clip_grad_norm: float = 0.0  # clip the global gradient norm to this; 0 = no clipping
 
 
@@ -258,6 +261,8 @@ def validate(config: Config) -> Config:
         fail("optim.warmup_steps", "must be non-negative")
     if not 0.0 <= config.optim.final_fraction <= 1.0:
         fail("optim.final_fraction", "must lie in [0, 1]")
+    if not 0.0 <= config.optim.decay_start < 1.0:
+        fail("optim.decay_start", "must lie in [0, 1)")
     if config.optim.decay_steps > 0 and config.optim.schedule != "constant":
         fail("optim.decay_steps", f"is {config.optim.decay_steps} with optim.schedule "
              f"{config.optim.schedule!r}: the step decay and a budget schedule do not combine "

@@ -69,11 +69,14 @@ def budget_fraction(updates: ArrayLike, num_steps: int, time_fraction: ArrayLike
 
 def schedule_scale(optim_config: OptimConfig, fraction: ArrayLike) -> jax.Array:
     """The multiplier of ``learning_rate`` at budget fraction p (clipped to [0, 1]) under
-    ``optim_config.schedule``: 1 for "constant"; "cosine" and "linear" go from 1 at p = 0 to
-    ``final_fraction`` at p = 1."""
+    ``optim_config.schedule``: 1 for "constant"; "cosine" and "linear" go from 1 at p =
+    ``decay_start`` (1 before it) to ``final_fraction`` at p = 1."""
     if optim_config.schedule not in LR_SCHEDULES:
         raise ValueError(f"schedule {optim_config.schedule!r} is not one of {LR_SCHEDULES}")
+    start = optim_config.decay_start
     p = jnp.clip(jnp.asarray(fraction, jnp.float32), 0.0, 1.0)
+    if start > 0.0:
+        p = jnp.clip((p - jnp.float32(start)) / jnp.float32(1.0 - start), 0.0, 1.0)
     final = jnp.float32(optim_config.final_fraction)
     if optim_config.schedule == "cosine":
         return final + (1.0 - final) * 0.5 * (1.0 + jnp.cos(jnp.pi * p))
