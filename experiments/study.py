@@ -157,9 +157,9 @@ def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_conf
     try:
         result = train(config, workdir, progress=sys.stderr.isatty())
     finally:
+        seconds = earlier.get("seconds", 0.0) + time.perf_counter() - started
         clock.parent.mkdir(parents=True, exist_ok=True)
-        clock.write_text(json.dumps({"seconds": earlier.get("seconds", 0.0) + time.perf_counter() - started,
-                                     "machines": machines}))
+        clock.write_text(json.dumps({"seconds": seconds, "machines": machines}))
     curve = _curve(workdir)
     if not curve or curve[-1]["step"] != steps:
         raise RuntimeError(f"{workdir}: no held-out evaluation at step {steps}")
@@ -168,7 +168,7 @@ def run_one(row: Row, seed: int, world: str, steps: int, out: Path, *, base_conf
     pose = {k: final[f"eval/{k}"] for k in POSE_KEYS if f"eval/{k}" in final}
     return {
         "row": row.name, "seed": seed, "world": world, "steps": steps,
-        "seconds": json.loads(clock.read_text())["seconds"],
+        "seconds": seconds,
         "depth": depth, "pose": pose, "curve": curve,
         "config": base_config, "overrides": list(row.overrides), "final_loss": result.final_loss,
         "machines": machines,
