@@ -29,11 +29,10 @@ for line in text.splitlines():
     if "stablehlo." not in line or line.startswith("#loc"):
         continue
     loc = re.search(r'loc\((#loc\d+|"[^"]*"[^)]*)\)\s*$', line)
-    name = resolve(loc.group(1)) if loc else ""
-    if loc and loc.group(1).startswith('"'):
-        name = re.match(r'"([^"]*)"', loc.group(1)).group(1)
+    name = resolve(loc.group(1)) if loc else ""  # a quoted location resolves to its own name
     parts = [p for p in name.split("/") if p]
-    key = "/".join(parts[:3]) if "branch_1_fun" not in name and not name.endswith("/cond") else "/".join(parts[:5])
+    # three levels of the name stack; five inside the step's finite-gradient cond (the optimiser)
+    key = "/".join(parts[:5] if "branch_1_fun" in name or name.endswith("/cond") else parts[:3])
     counts[key] += 1
     if "convolution" in line:
         convs[key] += 1
